@@ -1,0 +1,35 @@
+"""Shared test helpers: where the original study's fixtures live, and how to ask for them."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+# The fixtures are not ours to ship: they sit beside the checkout (../shared/fixtures),
+# or wherever EMPATHIC_FIXTURES points.
+FIXTURES = Path(
+    os.environ.get("EMPATHIC_FIXTURES")
+    or Path(__file__).resolve().parents[1].parent / "shared" / "fixtures"
+)
+
+
+def fixture_path(*parts: str) -> Path:
+    """The path of a shared fixture; skip (or, on CI, fail) when it is not there."""
+    path = FIXTURES.joinpath(*parts)
+    if not path.exists():
+        reason = (
+            f"fixture {'/'.join(parts)} not found under {FIXTURES}: the original study's"
+            " recordings live beside the checkout in ../shared/fixtures (or set EMPATHIC_FIXTURES)"
+        )
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(reason)
+        pytest.skip(reason)
+    return path
+
+
+@pytest.fixture
+def shared():
+    """``shared("openface", "nod.csv")`` -> the fixture's path (skips or fails when absent)."""
+    return fixture_path
