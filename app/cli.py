@@ -7,7 +7,7 @@ import os
 import sys
 from collections.abc import Sequence
 
-from app import cmd_robotaxi
+from app import cmd_reaction, cmd_robotaxi
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -20,6 +20,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     cmd_robotaxi.register(commands)
+    cmd_reaction.register(commands)
     return parser
 
 

@@ -54,3 +54,18 @@ class Episode:
             if s.picked is not None:
                 counts[s.picked] += 1
         return counts
+
+
+def rollout(env, agent, seed: int | None = None, max_steps: int | None = None) -> Episode:
+    """Play one episode without a view, as fast as it computes.
+
+    ``env`` is a :class:`robotaxi.env.RobotaxiEnv`, ``agent`` anything with reset/act."""
+    state = env.reset(seed)
+    agent.reset(seed)
+    episode = Episode.start(env.level, state, seed=seed, agent=type(agent).__name__)
+    limit = env.level.step_limit if max_steps is None else min(max_steps, env.level.step_limit)
+    for _ in range(limit):
+        result = env.step(agent.act(state))
+        episode.append(result)
+        state = result.state
+    return episode

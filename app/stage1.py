@@ -1,0 +1,104 @@
+"""Stage-1 data: simulated participants watching the behaviour agent, written as a dataset."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from tqdm import tqdm
+
+from app.timelines import PICKUP_PERIOD, STEP_PERIOD, episode_timeline
+from reaction.dataset import DatasetWriter
+from reaction.simulator import ANNOTATIONS, ReactionModel, SimulatedParticipant
+from robotaxi.agents import MixedAgent
+from robotaxi.env import RobotaxiEnv
+from robotaxi.episode import rollout
+from robotaxi.level import load_level
+
+
+@dataclass(frozen=True)
+class SimulationConfig:
+    """How a simulated stage-1 dataset is made (saved in its dataset.json)."""
+
+    participants: int = 17
+    episodes: int = 3  # per participant
+    pool: int = 6  # distinct behaviour-agent episodes to draw from, as in the study
+    seed: int = 0
+    level: str = "8x8-blank"
+    step_period: float = STEP_PERIOD
+    pickup_period: float = PICKUP_PERIOD
+    timing_jitter: float = 0.02  # s, uniform, on each step's display time
+    clock_offset: tuple[float, float] = (0.5, 3.0)  # camera starts this long before the game
+
+    def __post_init__(self) -> None:
+        if self.participants < 1 or self.episodes < 1 or self.pool < 1:
+            raise ValueError("participants, episodes and pool must be >= 1")
+        if self.episodes > self.pool:
+            raise ValueError(
+                f"{self.episodes} episodes per participant cannot be drawn without"
+                f" repetition from a pool of {self.pool}"
+            )
+
+
+def simulate_dataset(
+    out,
+    config: SimulationConfig,
+    model: ReactionModel | None = None,
+    overwrite: bool = False,
+    progress: bool = False,
+) -> str:
+    """Write a simulated stage-1 dataset to ``out``; returns a one-line summary."""
+    model = model or ReactionModel()
+    seeds = np.random.SeedSequence(config.seed)
+    pool_seq, people_seq, draw_seq = seeds.spawn(3)
+    level = load_level(config.level)
+    env, agent = RobotaxiEnv(level), MixedAgent(level)
+    pool_seeds = [int(s.generate_state(1)[0]) for s in pool_seq.spawn(config.pool)]
+    pool = [rollout(env, agent, seed=s) for s in pool_seeds]
+
+    writer = DatasetWriter(out, {
+        "name": f"simulated stage-1 dataset (seed {config.seed})",
+        "simulated": True,
+        "generator": {"tool": "empathic simulate-dataset", "config": asdict(config),
+                      "reaction_model": model.to_dict(), "pool_seeds": pool_seeds},
+    }, overwrite=overwrite)  # fmt: skip
+    draw = np.random.default_rng(draw_seq)
+    person_seeds = [int(s.generate_state(1)[0]) for s in people_seq.spawn(config.participants)]
+    total = config.participants * config.episodes
+    bar = tqdm(total=total, desc="simulating", unit="episode", disable=not progress)
+    events = 0
+    for k, pseed in enumerate(person_seeds):
+        pid = f"P{k + 1:02d}"
+        person = SimulatedParticipant(model, seed=pseed, participant_id=pid)
+        watched = [int(i) for i in draw.choice(config.pool, config.episodes, replace=False)]
+        writer.add_participant(
+            pid,
+            {
+                "simulated": True,
+                "survey": None,
+                "watched_pool": watched,
+                "reaction_params": person.params.to_dict(),
+            },
+        )
+        for j, i in enumerate(watched):
+            offset = float(np.round(draw.uniform(*config.clock_offset), 3))
+            timeline = episode_timeline(
+                pool[i], config.step_period, config.pickup_period, clock_offset=offset,
+                jitter=config.timing_jitter, seed=int(draw.integers(2**31)),
+            )  # fmt: skip
+            timeline.info.update(pool_index=i, pool_seed=pool_seeds[i])
+            session = person.watch(timeline, seed=j)
+            writer.add_episode(
+                pid,
+                f"episode_{j + 1}",
+                session.frames,
+                timeline,
+                (ANNOTATIONS, session.annotations),
+            )
+            events += len(timeline.events())
+            bar.update()
+    bar.close()
+    writer.close()
+    return (
+        f"{config.participants} participants x {config.episodes} episodes, {events} reward events"
+    )

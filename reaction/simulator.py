@@ -1,0 +1,461 @@
+"""A simulated participant: OpenFace-schema frames of a face reacting to what it watches.
+
+No public facial-reaction dataset exists for this task, so this stands in for people in tests,
+demos and the default model. It is a generative model of the reactions the EMPATHIC studies
+describe, with every parameter in :class:`ReactionModel`:
+
+- **Who**: each participant draws an expressiveness (how often and how strongly they react)
+  and their own gesture habits from the population values; a share of participants barely
+  react at all.
+- **When**: a reaction to an event starts from 2.8 s before it (anticipation: the viewer sees
+  the taxi heading for an object) to 3.6 s after it (mostly a short latency after).
+- **What**: negative events (-1, -5) make brow frowns (AU04, AU07), head shakes and pouts (AU15,
+  AU17) more likely; positive ones (+6) head nods and brow raises (AU01, AU02). Smiles (AU06,
+  AU12) are frequent after every kind of event and only weakly tied to the sign (people laugh
+  at crashes). -1 and -5 differ in how likely and how intense a reaction is, not in its kind.
+- **Background**: blinks (AU45), idle smiles and brow movements, glances away, slow drift of
+  the head pose, reactions to near misses that pay nothing, sensor noise, and stretches where
+  the tracker loses the face (success = 0).
+
+Frames come at 30 fps with OpenFace's columns, ranges and rounding. The simulator also returns
+per-frame gesture annotations (the auxiliary task's 7 gestures plus sentiment) and the latent
+reactions it drew, which is what an ideal observer would know (:func:`ideal_observer`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+import numpy as np
+
+from reaction.schema import AU_C_COLUMNS, AU_R_COLUMNS, FPS, FrameStream
+from reaction.timeline import REWARD_CLASSES, Timeline
+
+GESTURES: tuple[str, ...] = (
+    "smile", "pout", "eyebrow_raise", "eyebrow_frown", "head_nod", "head_shake", "eye_roll",
+)  # fmt: skip
+SENTIMENTS: tuple[str, ...] = ("positive", "negative", "neutral")
+ANNOTATIONS: tuple[str, ...] = GESTURES + SENTIMENTS
+"""The 10 per-frame annotation values of the auxiliary task (thesis 4.2)."""
+
+_R = {name: i for i, name in enumerate(AU_R_COLUMNS)}
+# How each facial gesture moves the AU intensities (OpenFace 0-5 scale) at full intensity.
+_GESTURE_AUS: dict[str, dict[str, float]] = {
+    "smile": {"AU06_r": 2.4, "AU12_r": 2.8, "AU25_r": 0.9, "AU26_r": 0.4},
+    "pout": {"AU15_r": 1.8, "AU17_r": 2.0, "AU23_r": 0.8},
+    "eyebrow_raise": {"AU01_r": 2.4, "AU02_r": 2.1, "AU05_r": 0.9},
+    "eyebrow_frown": {"AU04_r": 2.8, "AU07_r": 1.4, "AU09_r": 0.5},
+    "eye_roll": {"AU05_r": 0.6, "AU45_r": 0.8, "AU01_r": 0.5},
+}
+
+
+def _dist(**probs: float) -> dict[str, float]:
+    return {g: probs.get(g, 0.0) for g in GESTURES}
+
+
+@dataclass(frozen=True)
+class ReactionModel:
+    """Population parameters of the simulated participants (times in seconds)."""
+
+    fps: float = FPS
+    # who reacts, and how much
+    expressiveness_beta: tuple[float, float] = (4.0, 2.0)
+    barely_reacting_share: float = 0.15
+    barely_reacting_scale: float = 0.15
+    react_prob: tuple[float, float, float] = (0.85, 0.6, 0.75)  # for -5, -1, +6 at full expr.
+    intensity: tuple[float, float, float] = (1.0, 0.6, 0.8)  # for -5, -1, +6
+    intensity_jitter: tuple[float, float] = (0.6, 1.25)
+    near_miss_react_prob: float = 0.25
+    near_miss_intensity: float = 0.4
+    # when
+    anticipation_prob: float = 0.2
+    onset_range: tuple[float, float] = (-2.8, 3.6)
+    latency_median: float = 0.6
+    latency_log_sd: float = 0.5
+    duration_range: tuple[float, float] = (1.0, 2.6)
+    # what: gesture probabilities for negative and positive reactions
+    gestures_negative: dict[str, float] = field(
+        default_factory=lambda: _dist(
+            smile=0.35,
+            pout=0.35,
+            eyebrow_raise=0.15,
+            eyebrow_frown=0.55,
+            head_nod=0.05,
+            head_shake=0.4,
+            eye_roll=0.15,
+        )
+    )
+    gestures_positive: dict[str, float] = field(
+        default_factory=lambda: _dist(
+            smile=0.6,
+            pout=0.05,
+            eyebrow_raise=0.4,
+            eyebrow_frown=0.05,
+            head_nod=0.45,
+            head_shake=0.05,
+            eye_roll=0.02,
+        )
+    )
+    habit_concentration: float = 6.0  # lower = participants differ more in their habits
+    nod_amplitude: tuple[float, float] = (0.05, 0.14)  # rad
+    nod_frequency: tuple[float, float] = (1.5, 3.0)  # Hz
+    # background
+    blink_per_min: float = 15.0
+    idle_smile_per_min: float = 1.5
+    idle_brow_per_min: float = 1.0
+    glance_per_min: float = 1.0
+    glance_yaw: tuple[float, float] = (0.15, 0.4)  # rad
+    face_lost_per_min: float = 0.8
+    face_lost_duration: tuple[float, float] = (0.1, 1.5)
+    drift_sd: float = 0.03  # rad, stationary sd of the slow head-pose drift
+    drift_tau: float = 15.0
+    rotation_noise: float = 0.004  # rad per frame
+    translation_noise: float = 0.8  # mm per frame
+    au_noise: float = 0.12
+    au_rest_mean: float = 0.25  # mean resting intensity of an AU (people's neutral faces differ)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ReactionModel:
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown reaction model parameter(s) {sorted(unknown)}")
+        tuples = {k: tuple(v) for k, v in data.items() if isinstance(v, list)}
+        return cls(**{**data, **tuples})
+
+
+@dataclass(frozen=True)
+class Participant:
+    """One simulated person's own parameters, drawn from the population with a seed."""
+
+    id: str
+    seed: int
+    expressiveness: float
+    barely_reacts: bool
+    gestures_negative: dict[str, float]
+    gestures_positive: dict[str, float]
+    latency_median: float
+    au_rest: tuple[float, ...]  # resting intensity per AU_r
+    pose_rest: tuple[float, ...]  # resting head pose (mm, rad)
+    noise_scale: float
+    blink_per_min: float
+    idle_smile_per_min: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def react_prob(self, model: ReactionModel, label: int) -> float:
+        return min(1.0, model.react_prob[label] * self.expressiveness)
+
+
+def draw_participant(model: ReactionModel, seed: int, participant_id: str = "P01") -> Participant:
+    rng = np.random.default_rng([seed, 0x5EED])
+    barely = bool(rng.random() < model.barely_reacting_share)
+    expr = float(rng.beta(*model.expressiveness_beta))
+    if barely:
+        expr *= model.barely_reacting_scale
+    c = model.habit_concentration
+
+    def habits(pop: dict[str, float]) -> dict[str, float]:
+        out = {}
+        for g, p in pop.items():
+            p = min(max(p, 1e-3), 1 - 1e-3)
+            out[g] = float(rng.beta(c * p, c * (1 - p)))
+        return out
+
+    neg, pos = habits(model.gestures_negative), habits(model.gestures_positive)
+    au_rest = rng.gamma(1.5, model.au_rest_mean / 1.5, size=len(AU_R_COLUMNS))
+    pose_rest = (
+        rng.normal(0, 30), rng.normal(10, 20), rng.normal(600, 60),
+        rng.normal(0.1, 0.08), rng.normal(0, 0.08), rng.normal(0, 0.05),
+    )  # fmt: skip
+    return Participant(
+        id=participant_id, seed=seed, expressiveness=expr, barely_reacts=barely,
+        gestures_negative=neg, gestures_positive=pos,
+        latency_median=float(model.latency_median * rng.lognormal(0, 0.25)),
+        au_rest=tuple(float(v) for v in np.round(au_rest, 3)),
+        pose_rest=tuple(float(v) for v in pose_rest),
+        noise_scale=float(rng.uniform(0.7, 1.5)),
+        blink_per_min=float(model.blink_per_min * rng.uniform(0.5, 1.6)),
+        idle_smile_per_min=float(model.idle_smile_per_min * rng.uniform(0.3, 2.0)),
+    )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Reaction:
+    """A reaction the simulator drew (what an ideal observer would see without noise)."""
+
+    onset: float  # game clock
+    duration: float
+    intensity: float
+    gestures: tuple[str, ...]
+    sentiment: str  # "positive" | "negative" | "neutral"
+    cause: str  # "event" | "near_miss" | "idle"
+    event: int | None = None  # index of the reward event it answers
+
+
+@dataclass(frozen=True, eq=False)
+class Session:
+    frames: FrameStream  # camera clock
+    annotations: np.ndarray  # (N, 10) per-frame values of ANNOTATIONS
+    reactions: list[Reaction]
+    clock_offset: float  # camera time = game time + clock_offset
+
+
+def _gesture_draw(rng, probs: dict[str, float]) -> tuple[str, ...]:
+    chosen = tuple(g for g, p in probs.items() if rng.random() < p)
+    if not chosen:  # a visible reaction shows at least one gesture: the participant's likeliest
+        chosen = (max(probs, key=probs.get),)
+    return chosen
+
+
+def _envelope(t: np.ndarray, onset: float, duration: float) -> np.ndarray:
+    """0 -> 1 -> 0 over the reaction: 0.25 s raised-cosine rise, hold, smooth decay."""
+    rise, fall = 0.25, max(0.3, 0.4 * duration)
+    x = t - onset
+    out = np.zeros_like(t)
+    up = (x >= 0) & (x < rise)
+    out[up] = 0.5 - 0.5 * np.cos(np.pi * x[up] / rise)
+    hold = (x >= rise) & (x < duration - fall)
+    out[hold] = 1.0
+    down = (x >= max(rise, duration - fall)) & (x < duration)
+    out[down] = 0.5 + 0.5 * np.cos(np.pi * (x[down] - (duration - fall)) / fall)
+    return out
+
+
+class SimulatedParticipant:
+    """``SimulatedParticipant(seed=3).watch(timeline)`` -> a :class:`Session` of frames."""
+
+    def __init__(
+        self,
+        model: ReactionModel | None = None,
+        seed: int = 0,
+        participant_id: str = "P01",
+    ) -> None:
+        self.model = model or ReactionModel()
+        self.params = draw_participant(self.model, seed, participant_id)
+
+    def reactions(self, timeline: Timeline, rng: np.random.Generator) -> list[Reaction]:
+        """Draw the reactions to a timeline (events, near misses, idle behaviour)."""
+        m, p = self.model, self.params
+        out: list[Reaction] = []
+        for e, event in enumerate(timeline.events()):
+            label = event.label
+            if rng.random() >= p.react_prob(m, label):
+                continue
+            negative = REWARD_CLASSES[label] < 0
+            habits = p.gestures_negative if negative else p.gestures_positive
+            out.append(Reaction(
+                onset=event.t + self._onset(rng),
+                duration=float(rng.uniform(*m.duration_range)),
+                intensity=float(m.intensity[label] * rng.uniform(*m.intensity_jitter)),
+                gestures=_gesture_draw(rng, habits),
+                sentiment="negative" if negative else "positive",
+                cause="event", event=e,
+            ))  # fmt: skip
+        for miss in timeline.near_misses:
+            if rng.random() >= m.near_miss_react_prob * p.expressiveness:
+                continue
+            negative = rng.random() < 0.5  # relief or disappointment: no reliable sign
+            habits = p.gestures_negative if negative else p.gestures_positive
+            out.append(Reaction(
+                onset=miss.t + float(rng.uniform(-1.0, 1.0)),
+                duration=float(rng.uniform(*m.duration_range)),
+                intensity=float(m.near_miss_intensity * rng.uniform(*m.intensity_jitter)),
+                gestures=_gesture_draw(rng, habits),
+                sentiment="negative" if negative else "positive",
+                cause="near_miss",
+            ))  # fmt: skip
+        start, end = timeline.start - timeline.clock_offset, timeline.end + 4.0
+        for gesture, rate in (
+            ("smile", p.idle_smile_per_min),
+            ("eyebrow_raise", m.idle_brow_per_min),
+        ):
+            n = rng.poisson(rate * (end - start) / 60.0)
+            for t in rng.uniform(start, end, size=n):
+                out.append(
+                    Reaction(
+                        float(t),
+                        float(rng.uniform(1.0, 4.0)),
+                        float(rng.uniform(0.2, 0.6)),
+                        (gesture,),
+                        "neutral",
+                        "idle",
+                    )
+                )
+        return out
+
+    def _onset(self, rng: np.random.Generator) -> float:
+        m = self.model
+        lo, hi = m.onset_range
+        if rng.random() < m.anticipation_prob:
+            return float(rng.uniform(lo, 0.0))
+        return float(min(hi, self.params.latency_median * rng.lognormal(0, m.latency_log_sd)))
+
+    def watch(self, timeline: Timeline, seed: int = 0, tail: float = 4.0) -> Session:
+        """Frames of this participant watching ``timeline``. The camera starts
+        ``timeline.clock_offset`` seconds before the game clock's zero and runs ``tail``
+        seconds past the last step."""
+        m, p = self.model, self.params
+        rng = np.random.default_rng([p.seed, seed, 0xFACE])
+        offset = timeline.clock_offset
+        n = math.ceil((timeline.end + offset + tail) * m.fps)
+        cam = np.arange(n) / m.fps
+        game = cam - offset
+        reactions = self.reactions(timeline, rng)
+
+        au = np.tile(np.array(p.au_rest), (n, 1))
+        pose = np.tile(np.array(p.pose_rest), (n, 1))
+        ann = np.zeros((n, len(ANNOTATIONS)))
+        for r in reactions:
+            env = _envelope(game, r.onset, r.duration)
+            active = env > 0
+            if not active.any():
+                continue
+            for g in r.gestures:
+                ann[active, GESTURES.index(g)] = 1.0
+                if g in _GESTURE_AUS:
+                    for col, gain in _GESTURE_AUS[g].items():
+                        au[:, _R[col]] += gain * r.intensity * env
+                elif g in ("head_nod", "head_shake"):
+                    amp = rng.uniform(*m.nod_amplitude) * min(1.5, r.intensity / 0.8)
+                    freq = rng.uniform(*m.nod_frequency)
+                    wave = amp * np.sin(2 * np.pi * freq * (game - r.onset)) * env
+                    pose[:, 3 if g == "head_nod" else 4] += wave
+            ann[active, len(GESTURES) + SENTIMENTS.index(r.sentiment)] = 1.0
+            if "eye_roll" in r.gestures:
+                pose[:, 3] -= 0.05 * r.intensity * env  # a small upward tilt with the roll
+        ann[:, -1] = np.where(ann[:, len(GESTURES) : -1].any(axis=1), 0.0, 1.0)
+
+        self._background(rng, cam, game, au, pose)
+        au_r = np.clip(au + rng.normal(0, m.au_noise * p.noise_scale, au.shape), 0.0, 5.0)
+        au_r = np.round(au_r, 2)
+        au_c = self._presence(rng, au_r)
+        success = self._tracking(rng, cam)
+        pose[:, :3] = np.round(pose[:, :3], 1)  # OpenFace writes mm with 1 decimal
+        pose[:, 3:] = np.round(pose[:, 3:], 3)  # and radians with 3
+        pose[~success] = np.nan
+        au_r[~success] = np.nan
+        au_c[~success] = np.nan
+        confidence = np.where(success, np.round(rng.uniform(0.88, 0.98, n), 2), 0.0)
+        frames = FrameStream(
+            np.round(cam, 6),
+            success,
+            pose,
+            au_r,
+            au_c,
+            np.arange(1, n + 1),
+            confidence,
+            f"simulated:{p.id}",
+        )
+        return Session(frames, ann, reactions, offset)
+
+    def _background(self, rng, cam, game, au, pose) -> None:
+        m, p = self.model, self.params
+        n, dt = len(cam), 1.0 / m.fps
+        duration = n * dt
+        for _ in range(rng.poisson(p.blink_per_min * duration / 60.0)):
+            t, d = rng.uniform(0, duration), rng.uniform(0.1, 0.3)
+            au[:, _R["AU45_r"]] += rng.uniform(1.5, 3.5) * _envelope(cam, t, d)
+        for _ in range(rng.poisson(m.glance_per_min * duration / 60.0)):
+            t, d = rng.uniform(0, duration), rng.uniform(0.8, 2.5)
+            pose[:, 4] += rng.choice([-1, 1]) * rng.uniform(*m.glance_yaw) * _envelope(cam, t, d)
+        # slow drift: an Ornstein-Uhlenbeck process per rotation, scaled for translations
+        a = math.exp(-dt / m.drift_tau)
+        kick = m.drift_sd * math.sqrt(1 - a * a)
+        noise = rng.normal(0, 1, (n, 6)) * kick
+        drift = np.zeros((n, 6))
+        drift[0] = rng.normal(0, m.drift_sd, 6)
+        for i in range(1, n):
+            drift[i] = a * drift[i - 1] + noise[i]
+        drift[:, :3] *= 400.0  # ~mm per rad: leaning moves the head too
+        pose += drift
+        s = p.noise_scale
+        pose[:, 3:] += rng.normal(0, m.rotation_noise * s, (n, 3))
+        pose[:, :3] += rng.normal(0, m.translation_noise * s, (n, 3))
+
+    def _presence(self, rng, au_r: np.ndarray) -> np.ndarray:
+        n = len(au_r)
+        au_c = np.zeros((n, len(AU_C_COLUMNS)))
+        for j, col in enumerate(AU_C_COLUMNS):
+            name = col[:-2] + "_r"
+            if name in _R:
+                # the presence classifier is separate from the intensity regressor in OpenFace:
+                # it agrees with it mostly, not always
+                au_c[:, j] = (au_r[:, _R[name]] + rng.normal(0, 0.35, n)) > 1.0
+            else:  # AU28 (lip suck) has presence only
+                au_c[:, j] = rng.random(n) < 0.02
+        return au_c
+
+    def _tracking(self, rng, cam: np.ndarray) -> np.ndarray:
+        m = self.model
+        success = np.ones(len(cam), dtype=bool)
+        duration = cam[-1] if len(cam) else 0.0
+        for _ in range(rng.poisson(m.face_lost_per_min * duration / 60.0)):
+            t = rng.uniform(0, duration)
+            success[(cam >= t) & (cam < t + rng.uniform(*m.face_lost_duration))] = False
+        return success
+
+
+def ideal_observer(
+    model: ReactionModel | None = None,
+    participants: int = 200,
+    events_per_class: int = 50,
+    seed: int = 0,
+) -> dict[str, float]:
+    """Per-class recall of the Bayes-optimal classifier that sees each event's latent reaction
+    exactly (whether it happened, its gestures, its intensity) and knows every participant's
+    parameters - an upper bound for any model reading the noisy frames.
+
+    Classes are equally likely a priori; returns recall per class and balanced accuracy.
+    """
+    model = model or ReactionModel()
+    rng = np.random.default_rng(seed)
+    hits = np.zeros(3)
+    counts = np.zeros(3)
+    lo, hi = model.intensity_jitter
+    for k in range(participants):
+        p = draw_participant(model, seed * 100_003 + k, f"P{k}")
+        for label in range(3):
+            for _ in range(events_per_class):
+                reacted = rng.random() < p.react_prob(model, label)
+                if reacted:
+                    neg = REWARD_CLASSES[label] < 0
+                    gestures = _gesture_draw(
+                        rng, p.gestures_negative if neg else p.gestures_positive
+                    )
+                    intensity = model.intensity[label] * rng.uniform(lo, hi)
+                log_post = np.zeros(3)
+                for c in range(3):
+                    pr = p.react_prob(model, c)
+                    if not reacted:
+                        log_post[c] = math.log(max(1e-12, 1 - pr))
+                        continue
+                    habits = p.gestures_negative if REWARD_CLASSES[c] < 0 else p.gestures_positive
+                    like = pr * _gesture_likelihood(gestures, habits)
+                    scale = model.intensity[c]
+                    inside = scale * lo <= intensity <= scale * hi
+                    like *= (1.0 / (scale * (hi - lo))) if inside else 0.0
+                    log_post[c] = math.log(max(like, 1e-300))
+                best = np.flatnonzero(log_post >= log_post.max() - 1e-12)
+                hits[label] += (label in best) / len(best)
+                counts[label] += 1
+    recall = hits / counts
+    out = {f"recall_{REWARD_CLASSES[c]:+g}": float(recall[c]) for c in range(3)}
+    out["balanced_accuracy"] = float(recall.mean())
+    return out
+
+
+def _gesture_likelihood(gestures: tuple[str, ...], habits: dict[str, float]) -> float:
+    like = 1.0
+    for g, q in habits.items():
+        like *= q if g in gestures else (1 - q)
+    if len(gestures) == 1 and gestures[0] == max(habits, key=habits.get):
+        # the "at least one gesture" fallback can also produce this draw
+        like += math.prod(1 - q for q in habits.values())
+    return like
