@@ -7,7 +7,7 @@ import os
 import sys
 from collections.abc import Sequence
 
-from app import cmd_reaction, cmd_robotaxi
+from app import cmd_model, cmd_reaction, cmd_robotaxi
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -21,6 +21,7 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     cmd_robotaxi.register(commands)
     cmd_reaction.register(commands)
+    cmd_model.register(commands)
     return parser
 
 
@@ -33,6 +34,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # e.g. piped into `head`: stop quietly, also at exit's flush
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":

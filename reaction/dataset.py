@@ -19,6 +19,7 @@ interrupted run leaves a smaller dataset marked incomplete, never a corrupt one.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
@@ -188,6 +189,16 @@ class Dataset:
     @property
     def complete(self) -> bool:
         return bool(self.info.get("complete", False))
+
+    def fingerprint(self) -> str:
+        """A short hash of the index and participant files: tells whether a model's training
+        dataset is this one (frames are not hashed: that would read gigabytes)."""
+        h = hashlib.sha256((self.root / "dataset.json").read_bytes())
+        for p in self.participants:
+            h.update((self.root / p.id / "participant.json").read_bytes())
+            for e in p.episodes:
+                h.update((self.root / p.id / e / "timeline.json").read_bytes())
+        return h.hexdigest()[:16]
 
 
 # --- writing -------------------------------------------------------------------------------------

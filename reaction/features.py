@@ -29,12 +29,13 @@ from __future__ import annotations
 import json
 from collections import deque
 from collections.abc import Iterable, Iterator
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from reaction.configs import config_from_dict
 from reaction.schema import AU_C_COLUMNS, AU_R_COLUMNS, Frame, FrameStream
 
 N_FAU = len(AU_C_COLUMNS) + len(AU_R_COLUMNS)  # 35
@@ -52,7 +53,7 @@ class FeatureConfig:
     pool_stride: int = 5  # raw frames between consecutive frames of a window
     binarize_threshold: float | None = 1.0  # AU intensity -> 0/1; None keeps intensities
     k: int = 0  # pooled frames before the event frame
-    l: int = 12  # noqa: E741 (k and l are the thesis's names) pooled frames after the event
+    l: int = 12  # pooled frames after the event frame
     min_face_ratio: float = 0.5  # windows with fewer tracked frames are not used
 
     def __post_init__(self) -> None:
@@ -83,11 +84,7 @@ class FeatureConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> FeatureConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise ValueError(f"unknown feature config key(s) {sorted(unknown)}")
-        return cls(**data)
+        return config_from_dict(cls, data, "feature config")
 
     def save(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
@@ -109,6 +106,11 @@ class Features:
 
     def __len__(self) -> int:
         return len(self.timestamp)
+
+    def with_window(self, k: int, l: int) -> Features:
+        """The same per-frame features read with other window sizes (no recomputation)."""
+        config = replace(self.config, k=k, l=l)
+        return Features(self.timestamp, self.fau, self.head, self.face, config)
 
     def window(self, anchor: int) -> Window | None:
         """The window whose event frame pools raw frames [anchor, anchor + pool_size), or None

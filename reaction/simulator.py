@@ -25,11 +25,12 @@ reactions it drew, which is what an ideal observer would know (:func:`ideal_obse
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
 
+from reaction.configs import config_from_dict
 from reaction.schema import AU_C_COLUMNS, AU_R_COLUMNS, FPS, FrameStream
 from reaction.timeline import REWARD_CLASSES, Timeline
 
@@ -121,12 +122,7 @@ class ReactionModel:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ReactionModel:
-        known = {f.name for f in fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise ValueError(f"unknown reaction model parameter(s) {sorted(unknown)}")
-        tuples = {k: tuple(v) for k, v in data.items() if isinstance(v, list)}
-        return cls(**{**data, **tuples})
+        return config_from_dict(cls, data, "reaction model parameter")
 
 
 @dataclass(frozen=True)

@@ -33,3 +33,28 @@ def fixture_path(*parts: str) -> Path:
 def shared():
     """``shared("openface", "nod.csv")`` -> the fixture's path (skips or fails when absent)."""
     return fixture_path
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory):
+    """A small simulated stage-1 dataset: 4 participants x 3 episodes from a pool of 3."""
+    from app.stage1 import SimulationConfig, simulate_dataset
+
+    root = tmp_path_factory.mktemp("tiny") / "dataset"
+    simulate_dataset(root, SimulationConfig(participants=4, episodes=3, pool=3, seed=99))
+    return root
+
+
+@pytest.fixture
+def cli(capsys):
+    """Run the empathic command line as a user would: ``cli("dataset", "check", path)`` ->
+    (exit code, stdout, stderr). Whatever happens, no traceback may reach the user."""
+    from app.cli import main
+
+    def run(*args):
+        code = main([str(a) for a in args])
+        out = capsys.readouterr()
+        assert "Traceback" not in out.out + out.err
+        return code, out.out, out.err
+
+    return run

@@ -14,13 +14,6 @@ from reaction.schema import FrameStream
 from reaction.timeline import Step, Timeline
 
 
-def run(capsys, *args):
-    code = main([str(a) for a in args])
-    out = capsys.readouterr()
-    assert "Traceback" not in out.out + out.err
-    return code, out.out, out.err
-
-
 @pytest.fixture(scope="module")
 def small(tmp_path_factory):
     root = tmp_path_factory.mktemp("ds") / "small"
@@ -89,8 +82,8 @@ def test_same_seed_same_dataset(small, tmp_path):
         assert (small / rel).read_bytes() == (again / rel).read_bytes()
 
 
-def test_dataset_check_prints_the_summary(small, capsys):
-    code, out, _ = run(capsys, "dataset", "check", small)
+def test_dataset_check_prints_the_summary(small, cli):
+    code, out, _ = cli("dataset", "check", small)
     assert code == 0 and out.rstrip().endswith("ok")
     assert "3 participants, 6 episodes" in out
     assert "reward events:" in out and "face lost in" in out
@@ -98,11 +91,11 @@ def test_dataset_check_prints_the_summary(small, capsys):
     totals = report.totals()
     assert totals["frames"] == sum(e.frames for e in report.episodes)
     assert sum(totals["events"].values()) > 200
-    code, out, _ = run(capsys, "dataset", "check", small, "--json")
+    code, out, _ = cli("dataset", "check", small, "--json")
     assert json.loads(out)["ok"] is True
 
 
-def test_dataset_check_reports_broken_files(small, tmp_path, capsys):
+def test_dataset_check_reports_broken_files(small, tmp_path, cli):
     broken = tmp_path / "broken"
     shutil.copytree(small, broken)
     csv = broken / "P01" / "episode_2" / "frames.csv"
@@ -110,18 +103,18 @@ def test_dataset_check_reports_broken_files(small, tmp_path, capsys):
     lines[40] = lines[40].replace("0.", "x.", 1)
     csv.write_text("\n".join(lines) + "\n")
     (broken / "P02" / "episode_1" / "timeline.json").write_text("{not json")
-    code, out, _ = run(capsys, "dataset", "check", broken)
+    code, out, _ = cli("dataset", "check", broken)
     assert code == 1
     assert "2 problem(s)" in out
     assert "P01/episode_2/frames.csv, line 41" in out
     assert "timeline.json: not valid JSON" in out
 
 
-def test_dataset_check_on_something_else(tmp_path, capsys):
-    code, out, _ = run(capsys, "dataset", "check", tmp_path)
+def test_dataset_check_on_something_else(tmp_path, cli):
+    code, out, _ = cli("dataset", "check", tmp_path)
     assert code == 1 and "dataset.json: missing" in out
     (tmp_path / "dataset.json").write_text(json.dumps({"format": "other/9"}))
-    code, out, _ = run(capsys, "dataset", "check", tmp_path)
+    code, out, _ = cli("dataset", "check", tmp_path)
     assert code == 1 and "expected 'empathic-dataset/1'" in out
 
 
@@ -142,19 +135,19 @@ def test_an_interrupted_writer_leaves_a_readable_dataset_marked_incomplete(tmp_p
         DatasetWriter(tmp_path / "d", {})
 
 
-def test_simulate_dataset_refuses_a_non_empty_folder(tmp_path, capsys):
+def test_simulate_dataset_refuses_a_non_empty_folder(tmp_path, cli):
     (tmp_path / "x").mkdir()
     (tmp_path / "x" / "keep.txt").write_text("mine")
-    code, _, err = run(capsys, "simulate-dataset", "--participants", "1", tmp_path / "x")
+    code, _, err = cli("simulate-dataset", "--participants", "1", tmp_path / "x")
     assert code == 2 and "not empty" in err
-    code, _, err = run(capsys, "simulate-dataset", "--episodes", "9", tmp_path / "y")
+    code, _, err = cli("simulate-dataset", "--episodes", "9", tmp_path / "y")
     assert code == 2 and "pool of 6" in err
 
 
-def test_features_command_summarises_a_real_recording(shared, tmp_path, capsys):
+def test_features_command_summarises_a_real_recording(shared, tmp_path, cli):
     nod = shared("openface", "nod.csv")
     out_csv = tmp_path / "nod_features.csv"
-    code, out, _ = run(capsys, "features", nod, "--out", out_csv)
+    code, out, _ = cli("features", nod, "--out", out_csv)
     assert code == 0
     assert "25 frames" in out and "face lost: 5 frames" in out
     assert "nod/shake" in out and "most active action units" in out
@@ -165,8 +158,8 @@ def test_features_command_summarises_a_real_recording(shared, tmp_path, capsys):
     assert (tmp_path / "nod_features.config.json").is_file()
 
 
-def test_features_command_on_a_bad_file(tmp_path, capsys):
+def test_features_command_on_a_bad_file(tmp_path, cli):
     bad = tmp_path / "bad.csv"
     bad.write_text("frame, timestamp, success\n1, 0.0, 1\n")
-    code, _, err = run(capsys, "features", bad)
+    code, _, err = cli("features", bad)
     assert code == 2 and "bad.csv, line 1: missing columns" in err

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.cli import main
 from robotaxi.agents import mixed_mode_rewards
 from robotaxi.legacy import (
     RecordError,
@@ -32,16 +31,9 @@ def record_path(shared):
     return lambda name: shared("robotaxi_records", name)
 
 
-def run_cli(capsys, *args):
-    code = main(list(args))
-    out = capsys.readouterr()
-    assert "Traceback" not in out.out + out.err
-    return code, out.out, out.err
-
-
-def test_all_five_fixture_records_pass_verify_record(record_path, capsys):
+def test_all_five_fixture_records_pass_verify_record(record_path, cli):
     paths = [str(record_path(n)) for n in RECORDS]
-    code, out, _ = run_cli(capsys, "robotaxi", "verify-record", *paths)
+    code, out, _ = cli("robotaxi", "verify-record", *paths)
     assert code == 0
     assert out.count("all transitions match") == 5
     assert "pilot_study_episode_0.record: 400 steps" in out
@@ -75,9 +67,8 @@ def test_inferred_rewards(record_path):
     assert to_episode(study).score == -3  # a stage-1 episode: its known score
 
 
-def test_given_rewards_that_contradict_the_record_fail(record_path, capsys):
-    code, out, _ = run_cli(
-        capsys,
+def test_given_rewards_that_contradict_the_record_fail(record_path, cli):
+    code, out, _ = cli(
         "robotaxi",
         "verify-record",
         str(record_path(RECORDS[4])),
@@ -156,22 +147,22 @@ def study_text(record_path):
     return record_path(RECORDS[0]).read_text()
 
 
-def verify_text(tmp_path, capsys, text, name="bad.record"):
+def verify_text(tmp_path, cli, text, name="bad.record"):
     path = tmp_path / name
     path.write_text(text)
-    return run_cli(capsys, "robotaxi", "verify-record", str(path))
+    return cli("robotaxi", "verify-record", str(path))
 
 
-def test_a_wrong_reward_is_reported(tmp_path, capsys, study_text):
+def test_a_wrong_reward_is_reported(tmp_path, cli, study_text):
     _, blocks, _ = blocks_of(study_text)
     k = next(i for i, b in enumerate(blocks) if "\nR=6\n" in b)
     bad = corrupt(study_text, k, lambda b: set_line(b, "R=", "-1"))
-    code, out, _ = verify_text(tmp_path, capsys, bad)
+    code, out, _ = verify_text(tmp_path, cli, bad)
     assert code == 1
     assert f"step {k}: reward: expected -1, got 6 (the car took passenger)" in out
 
 
-def test_a_teleporting_car_is_reported(tmp_path, capsys, study_text):
+def test_a_teleporting_car_is_reported(tmp_path, cli, study_text):
     k = 50
     _, blocks, _ = blocks_of(study_text)
     head, body = find(blocks[k], 4), find(blocks[k], 5)
@@ -182,13 +173,13 @@ def test_a_teleporting_car_is_reported(tmp_path, capsys, study_text):
         if abs(x - head[0]) + abs(y - head[1]) > 3 and blocks[k].split("\n")[y][x] == "0"
     )
     bad = corrupt(study_text, k, lambda b: grid_edit(b, {head: 0, target: 4}))
-    code, out, _ = verify_text(tmp_path, capsys, bad)
+    code, out, _ = verify_text(tmp_path, cli, bad)
     assert code == 1
     assert f"step {k}: car: expected at {target}" in out
     assert body != target
 
 
-def test_an_object_appearing_too_early_is_reported(tmp_path, capsys, study_text):
+def test_an_object_appearing_too_early_is_reported(tmp_path, cli, study_text):
     # find a step whose successor shows a newly spawned object and show it one step early
     _, blocks, _ = blocks_of(study_text)
     for k in range(5, 150):
@@ -204,15 +195,15 @@ def test_an_object_appearing_too_early_is_reported(tmp_path, capsys, study_text)
             digit = nxt[y][x]
             break
     bad = corrupt(study_text, k, lambda b: grid_edit(b, {(x, y): digit}))
-    code, out, _ = verify_text(tmp_path, capsys, bad)
+    code, out, _ = verify_text(tmp_path, cli, bad)
     assert code == 1
     assert f"step {k}: cell ({x}, {y}): expected {ObjectType(int(digit)).key}, got nothing" in out
     assert "appears too early" in out
 
 
-def test_a_truncated_record_is_a_clear_error(tmp_path, capsys, study_text):
+def test_a_truncated_record_is_a_clear_error(tmp_path, cli, study_text):
     for cut in (len(study_text) // 2, study_text.rindex("{")):
-        code, _, err = verify_text(tmp_path, capsys, study_text[:cut])
+        code, _, err = verify_text(tmp_path, cli, study_text[:cut])
         assert code == 2
         assert "truncated" in err and "bad.record" in err
 
@@ -235,17 +226,17 @@ def test_a_truncated_record_is_a_clear_error(tmp_path, capsys, study_text):
         (lambda t: "", "empty"),
     ],
 )
-def test_a_malformed_record_is_a_clear_error(tmp_path, capsys, study_text, mangle, message):
-    code, _, err = verify_text(tmp_path, capsys, mangle(study_text))
+def test_a_malformed_record_is_a_clear_error(tmp_path, cli, study_text, mangle, message):
+    code, _, err = verify_text(tmp_path, cli, mangle(study_text))
     assert code == 2
     assert message in err
     assert "line" in err or "empty" in err
 
 
-def test_a_binary_file_is_refused(tmp_path, capsys):
+def test_a_binary_file_is_refused(tmp_path, cli):
     path = tmp_path / "x.record"
     path.write_bytes(b"\x89PNG\xff\xfe\x00")
-    code, _, err = run_cli(capsys, "robotaxi", "verify-record", str(path))
+    code, _, err = cli("robotaxi", "verify-record", str(path))
     assert code == 2 and "not a text file" in err
 
 

@@ -1,0 +1,114 @@
+"""Training and inference cost of the reaction mapping. Run: python bench/training.py
+
+Simulates a 17 x 3 stage-1 dataset (or reads --dataset DIR), then times:
+- the full per-participant model selection for one hyper-parameter set (17 folds, the thesis's
+  protocol; --folds N for fewer), and so the median time of one fold;
+- the final model's training;
+- inference for one window (the live path) and for batches, median and p99.
+All on the CPU (torch threads as the training config sets them: 1). Prints a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from app.stage1 import SimulationConfig, simulate_dataset
+from reaction.dataset import Dataset
+from reaction.features import FeatureConfig
+from reaction.training import (
+    TrainConfig,
+    cross_validate,
+    episodes_by_participant,
+    holdout_split,
+    load_episodes,
+    mapping_for,
+    participant_folds,
+    train_final,
+)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--dataset", type=Path, default=None)
+    parser.add_argument("--folds", type=int, default=None, help="default: all participants")
+    parser.add_argument("--seed", type=int, default=3)
+    args = parser.parse_args()
+
+    with tempfile.TemporaryDirectory() as tmp:
+        root = args.dataset
+        if root is None:
+            root = Path(tmp) / "ds"
+            simulate_dataset(root, SimulationConfig(seed=args.seed))
+        features = FeatureConfig()
+        t = time.perf_counter()
+        data = load_episodes(Dataset.open(root), features)
+        load_s = time.perf_counter() - t
+    config = TrainConfig(device="cpu")
+    mapping = mapping_for(features, data)
+    holdout = holdout_split(episodes_by_participant(data), 0)
+    folds = participant_folds(episodes_by_participant(data), holdout, 0)[: args.folds]
+    fold_times: list[float] = []
+    last = [time.perf_counter()]
+
+    def lap(i: int, loss: float) -> None:
+        now = time.perf_counter()
+        fold_times.append(now - last[0])
+        last[0] = now
+        print(
+            f"  fold {i + 1}/{len(folds)}: {fold_times[-1]:.1f} s, validation CE {loss:.4f}",
+            flush=True,
+        )
+
+    t = time.perf_counter()
+    cv = cross_validate(data, features, mapping, config, holdout, folds, lap)
+    cv_s = time.perf_counter() - t
+    t = time.perf_counter()
+    model, fit, _ = train_final(data, features, mapping, config, holdout)
+    final_s = time.perf_counter() - t
+
+    rng = np.random.default_rng(0)
+    latency = {}
+    for batch in (1, 64):
+        fau = rng.integers(0, 2, (batch, features.window, 35)).astype(np.float32)
+        head = rng.normal(0, 0.1, (batch, features.window, 54)).astype(np.float32)
+        torch.set_num_threads(1)
+        for _ in range(50):
+            model.predict(fau, head, features)
+        times = []
+        for _ in range(1000 if batch == 1 else 200):
+            s = time.perf_counter()
+            model.predict(fau, head, features)
+            times.append(time.perf_counter() - s)
+        latency[batch] = np.array(times) * 1e3
+
+    n = len(folds)
+    print(
+        f"\n{len(data)} episodes ({load_s:.1f} s to extract features);"
+        f" {torch.get_num_threads()} torch thread(s), CPU"
+    )
+    print(f"{'what':<46} {'median':>10} {'max | total':>12}")
+    print(
+        f"{'one fold (train + validate), of ' + str(n):<46} {np.median(fold_times):>9.1f}s"
+        f" {max(fold_times):>11.1f}s"
+    )
+    print(f"{f'model selection, {n} per-participant folds':<46} {'':>10} {cv_s:>11.1f}s")
+    print(
+        f"{f'final model ({len(fit.history)} epochs, best {fit.best_epoch})':<46} {'':>10}"
+        f" {final_s:>11.1f}s"
+    )
+    for batch, ms in latency.items():
+        print(
+            f"{f'inference, batch of {batch} window(s)':<46} {np.median(ms):>8.3f}ms"
+            f" {np.percentile(ms, 99):>10.3f}ms"
+        )
+    print(f"mean validation cross-entropy: {cv['mean_validation_ce']:.4f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,332 @@
+"""The reaction mapping: a network from a window of facial features to reward-class probabilities.
+
+Architecture of the thesis (appendix A.3.3), every size configurable; the defaults are its best
+configuration::
+
+    FAU window (W x 35), flattened frame-major -> clamp(x, 0, 1) - 0.5 -> Linear(35W, 64) --+
+    head window (W x 54), flattened frame-major --------------------> Linear(54W, 32) --+--+
+    concatenate (96) -> [Linear -> BatchNorm1d -> LeakyReLU(0.01) -> Dropout(0.63)] x widths
+    (128, 128, 64, 8) -> Linear(8, 3) logits for the classes -5, -1, +6.
+    auxiliary head: Linear(128, 10W) on the output of the first BatchNorm (gesture annotations)
+
+Layer names and indices follow the original code, so its state dicts load unchanged.
+
+A model file holds the weights together with the feature configuration they were trained on
+and the training metadata; :meth:`MappingModel.predict` refuses windows made with another
+feature configuration, so a model can never be applied to features it was not trained on.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from reaction.configs import config_from_dict
+from reaction.features import N_FAU, FeatureConfig, Window
+
+MODEL_FORMAT = "empathic-mapping/1"
+N_CLASSES = 3
+N_AUX = 10
+
+
+class ModelFileError(ValueError):
+    """A model file that cannot be used, with the reason."""
+
+
+class FeatureMismatchError(ValueError):
+    """Features made with a configuration the model was not trained on."""
+
+
+@dataclass(frozen=True)
+class MappingConfig:
+    """Sizes of the network. ``embed_fau=0`` or ``embed_head=0`` drops that input (ablations);
+    ``aux_per_frame=0`` drops the auxiliary head."""
+
+    window: int = 13
+    n_fau: int = N_FAU
+    n_head: int = 54
+    embed_fau: int = 64
+    embed_head: int = 32
+    hidden: tuple[int, ...] = (128, 128, 64, 8)
+    dropout: float = 0.63
+    leaky_slope: float = 0.01
+    aux_per_frame: int = N_AUX
+
+    def __post_init__(self) -> None:
+        if self.window < 1 or not self.hidden or min(self.hidden) < 1:
+            raise ValueError("window and every hidden width must be >= 1")
+        if self.embed_fau < 0 or self.embed_head < 0 or self.embed_fau + self.embed_head == 0:
+            raise ValueError("at least one of embed_fau, embed_head must be > 0")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["hidden"] = list(self.hidden)
+        return d
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> MappingConfig:
+        return config_from_dict(cls, data, "mapping config")
+
+
+class ReactionMapping(nn.Module):
+    def __init__(self, config: MappingConfig | None = None) -> None:
+        super().__init__()
+        self.config = c = config or MappingConfig()
+        if c.embed_fau:
+            self.facs_input = nn.Linear(c.n_fau * c.window, c.embed_fau)
+        if c.embed_head:
+            self.pose_input = nn.Linear(c.n_head * c.window, c.embed_head)
+        layers: list[nn.Module] = []
+        width = c.embed_fau + c.embed_head
+        for h in c.hidden:
+            layers += [
+                nn.Linear(width, h),
+                nn.BatchNorm1d(h),
+                nn.LeakyReLU(c.leaky_slope),
+                nn.Dropout(c.dropout),
+            ]
+            width = h
+        self.hidden = nn.Sequential(*layers)
+        self.out = nn.Linear(width, N_CLASSES)
+        if c.aux_per_frame:
+            self.fc_rec = nn.Linear(c.hidden[0], c.aux_per_frame * c.window)
+
+    def forward(
+        self, fau: torch.Tensor, head: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(B, W, 35) and (B, W, 54) (or already flattened) -> logits (B, 3), aux (B, 10W)."""
+        b = fau.shape[0]
+        parts = []
+        if self.config.embed_fau:
+            parts.append(self.facs_input(fau.reshape(b, -1).clamp(0.0, 1.0) - 0.5))
+        if self.config.embed_head:
+            parts.append(self.pose_input(head.reshape(b, -1)))
+        x = torch.cat(parts, dim=1)
+        aux = None
+        for i, layer in enumerate(self.hidden):
+            x = layer(x)
+            if i == 1 and self.config.aux_per_frame:
+                aux = self.fc_rec(x)  # the thesis's aux head reads the first BatchNorm
+        return self.out(x), aux
+
+
+def mapping_loss(
+    logits: torch.Tensor,
+    labels: torch.Tensor,
+    aux: torch.Tensor | None = None,
+    aux_target: torch.Tensor | None = None,
+    lambda1: float = 2.0,
+    lambda2: float = 1.0,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The thesis's three-part loss (4.2): cross-entropy over the 3 classes, plus lambda1 times
+    the binary cross-entropy of negative vs positive with logits [logsumexp(z_-5, z_-1), z_+6],
+    plus lambda2 times the squared error of the auxiliary head."""
+    ce = nn.functional.cross_entropy(logits, labels)
+    binary = torch.stack([torch.logsumexp(logits[:, :2], dim=1), logits[:, 2]], dim=1)
+    bce = nn.functional.cross_entropy(binary, (labels == 2).long())
+    total = ce + lambda1 * bce
+    # detached tensors, not floats: reading a value back costs a sync the training loop skips
+    parts = {"ce": ce.detach(), "bce": bce.detach()}
+    if aux is not None and aux_target is not None and lambda2:
+        mse = nn.functional.mse_loss(aux, aux_target.reshape(aux.shape))
+        total = total + lambda2 * mse
+        parts["aux"] = mse.detach()
+    parts["total"] = total.detach()
+    return total, parts
+
+
+def pick_device(device: str = "auto") -> torch.device:
+    """'auto' takes a CUDA device when one is present, else the CPU."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+@dataclass
+class MappingModel:
+    """A trained mapping with everything needed to apply it correctly."""
+
+    network: ReactionMapping
+    features: FeatureConfig
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.features.window != self.network.config.window:
+            raise ValueError(
+                f"the feature window ({self.features.window} frames: k={self.features.k},"
+                f" l={self.features.l}) does not fit the network's ({self.network.config.window})"
+            )
+
+    @property
+    def config(self) -> MappingConfig:
+        return self.network.config
+
+    def check_features(self, config: FeatureConfig) -> None:
+        if config != self.features:
+            diff = {
+                f.name: (getattr(config, f.name), getattr(self.features, f.name))
+                for f in fields(FeatureConfig)
+                if getattr(config, f.name) != getattr(self.features, f.name)
+            }
+            detail = ", ".join(f"{k}: got {a!r}, model expects {b!r}" for k, (a, b) in diff.items())
+            raise FeatureMismatchError(f"features do not match the model's ({detail})")
+
+    @torch.inference_mode()
+    def predict(
+        self, fau: np.ndarray, head: np.ndarray, feature_config: FeatureConfig
+    ) -> np.ndarray:
+        """Class probabilities (B, 3) for windows (B, W, 35) and (B, W, 54)."""
+        self.check_features(feature_config)
+        self.network.eval()
+        device = next(self.network.parameters()).device
+        f = torch.as_tensor(np.asarray(fau, dtype=np.float32), device=device)
+        h = torch.as_tensor(np.asarray(head, dtype=np.float32), device=device)
+        if f.ndim == 2:
+            f, h = f[None], h[None]
+        logits, _ = self.network(f, h)
+        return torch.softmax(logits, dim=1).cpu().numpy().astype(np.float64)
+
+    def predict_window(self, window: Window, feature_config: FeatureConfig) -> np.ndarray:
+        return self.predict(window.fau[None], window.head[None], feature_config)[0]
+
+    # --- files ---
+
+    def save(self, path: str | Path) -> None:
+        payload = {
+            "format": MODEL_FORMAT,
+            "mapping_config": self.config.to_dict(),
+            "feature_config": self.features.to_dict(),
+            # plain JSON types only: what weights_only loading accepts, and readable anywhere
+            "metadata": json.loads(json.dumps(self.metadata, default=str)),
+            "state_dict": {k: v.detach().cpu() for k, v in self.network.state_dict().items()},
+        }
+        buffer = io.BytesIO()
+        torch.save(payload, buffer)
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_bytes(buffer.getvalue())
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, path: str | Path, device: str = "cpu") -> MappingModel:
+        path = Path(path)
+        try:
+            payload = torch.load(path, map_location="cpu", weights_only=True)
+        except FileNotFoundError:
+            raise ModelFileError(f"{path}: no such file") from None
+        except Exception as e:  # torch raises many kinds for a corrupt or foreign file
+            raise ModelFileError(
+                f"{path}: not a readable model file ({type(e).__name__}: {str(e)[:120]})"
+            ) from None
+        if not isinstance(payload, dict) or payload.get("format") != MODEL_FORMAT:
+            hint = ""
+            if isinstance(payload, dict) and "facs_input.weight" in payload:
+                hint = " (it looks like an original EMPATHIC state dict: use"
+                hint += " 'empathic model import-original')"
+            raise ModelFileError(f"{path}: not an {MODEL_FORMAT} model file{hint}")
+        try:
+            config = MappingConfig.from_dict(payload["mapping_config"])
+            features = FeatureConfig.from_dict(payload["feature_config"])
+            network = ReactionMapping(config)
+            network.load_state_dict(payload["state_dict"])
+        except (KeyError, ValueError, RuntimeError) as e:
+            raise ModelFileError(f"{path}: inconsistent model file ({str(e)[:200]})") from None
+        network.to(pick_device(device)).eval()
+        return cls(network, features, dict(payload.get("metadata", {})))
+
+
+def import_original(
+    state_dict: dict[str, torch.Tensor],
+    k: int | None = None,
+    l: int | None = None,
+    dropout: float = 0.63,
+) -> MappingModel:
+    """A MappingModel from the original EMPATHIC code's state dict; sizes are read from it.
+
+    The window is read from the input layer; its split into (k, l) is not in the file: the
+    original used k=0, l=12 for 13 frames and k=4, l=18 for its 23-frame online model, and
+    other widths need k and l given."""
+    try:
+        fau_w = state_dict["facs_input.weight"]
+        head_w = state_dict["pose_input.weight"]
+        out_w = state_dict["out.weight"]
+    except KeyError as e:
+        raise ModelFileError(f"not an original EMPATHIC state dict: no {e.args[0]!r}") from None
+    if fau_w.shape[1] % N_FAU:
+        raise ModelFileError(f"facs_input takes {fau_w.shape[1]} inputs, not a multiple of 35")
+    window = fau_w.shape[1] // N_FAU
+    n_head = head_w.shape[1] // window
+    if n_head * window != head_w.shape[1]:
+        raise ModelFileError(f"pose_input takes {head_w.shape[1]} inputs, not {window} frames")
+    linear = sorted(
+        int(key.split(".")[1]) for key in state_dict
+        if key.startswith("hidden.") and key.endswith(".weight")
+        and state_dict[key].ndim == 2
+    )  # fmt: skip
+    hidden = tuple(int(state_dict[f"hidden.{i}.weight"].shape[0]) for i in linear)
+    if linear != [4 * j for j in range(len(linear))]:
+        raise ModelFileError(f"unexpected hidden layer layout {linear} (expected 0, 4, 8, ...)")
+    aux = 0
+    if "fc_rec.weight" in state_dict:
+        aux = int(state_dict["fc_rec.weight"].shape[0]) // window
+    if out_w.shape[0] != N_CLASSES:
+        raise ModelFileError(f"the output layer has {out_w.shape[0]} classes, expected 3")
+    if k is None or l is None:
+        known = {13: (0, 12), 23: (4, 18)}
+        if window not in known:
+            raise ModelFileError(
+                f"a {window}-frame window: say how it splits around the event (k before, l"
+                " after, k + 1 + l = window)"
+            )
+        k, l = known[window]
+    if k + 1 + l != window:
+        raise ModelFileError(f"k + 1 + l = {k + 1 + l}, but the weights take {window} frames")
+    config = MappingConfig(
+        window=window, n_head=n_head, embed_fau=int(fau_w.shape[0]),
+        embed_head=int(head_w.shape[0]), hidden=hidden, dropout=dropout, aux_per_frame=aux,
+    )  # fmt: skip
+    network = ReactionMapping(config)
+    try:
+        network.load_state_dict(state_dict)
+    except RuntimeError as e:
+        raise ModelFileError(
+            f"the state dict does not fit its own sizes ({str(e)[:200]})"
+        ) from None
+    network.eval()
+    features = FeatureConfig(k=k, l=l)
+    if features.n_head != n_head:
+        raise ModelFileError(f"{n_head} head features per frame; ours are {features.n_head}")
+    meta = {"origin": "original EMPATHIC weights (CoRL 2020 code)", "trained_on": "stage-1 study"}
+    return MappingModel(network, features, meta)
+
+
+def count_parameters(network: nn.Module) -> int:
+    return sum(p.numel() for p in network.parameters())
+
+
+def default_model_path() -> Path:
+    """The mapping shipped with the package (trained on SIMULATED participants; rebuild it
+    with ``empathic model build-default``)."""
+    return Path(__file__).resolve().parent / "models" / "default.pt"
+
+
+def load_model(path: str | Path | None = None, device: str = "cpu") -> MappingModel:
+    """A model file, or the shipped default when ``path`` is None."""
+    if path is None:
+        path = default_model_path()
+        if not path.is_file():
+            raise ModelFileError(
+                f"the default mapping is missing ({path}): rebuild it with"
+                " 'empathic model build-default --out reaction/models/default.pt'"
+            )
+    return MappingModel.load(path, device)

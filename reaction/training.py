@@ -1,0 +1,409 @@
+"""Training the reaction mapping, with the thesis's data splits (appendix A.3.2), done honestly.
+
+- **Holdout**: one random episode per participant, never used for training, early stopping or
+  selection; only the final evaluation reads it.
+- **Per-participant folds** (model selection): for target participant *s*, one of its other
+  episodes is the validation set; half (first or second, by event order) of one non-holdout,
+  non-validation episode of *every* participant is the test set, which decides early stopping;
+  everything else trains. A hyper-parameter set is scored by its mean validation loss.
+- **Final model**: the same without a validation set: test halves for early stopping, the rest
+  trains. The figure reported for it comes from the holdout, which no step above has seen.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any, Literal
+
+import numpy as np
+import torch
+
+from reaction.align import Anchors, LabelledWindows, event_windows
+from reaction.configs import config_from_dict
+from reaction.dataset import Dataset
+from reaction.features import FeatureConfig, Features, extract
+from reaction.mapping import MappingConfig, MappingModel, ReactionMapping, mapping_loss, pick_device
+from reaction.timeline import Timeline
+
+EpisodeKey = tuple[str, str]  # (participant, episode)
+Half = Literal["first", "second"]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings (thesis best: Adam, lr 1e-3, batch 8, lambda1 2, lambda2 1)."""
+
+    lr: float = 1e-3
+    batch_size: int = 8
+    lambda1: float = 2.0
+    lambda2: float = 1.0
+    max_epochs: int = 40
+    patience: int = 6  # epochs without a better test loss before stopping
+    epoch_windows: int | None = None  # windows drawn per epoch; default: the training set size
+    weight_decay: float = 0.0
+    anchors: str = "step"  # windows per event: every pooled frame of its step, or its onset
+    seed: int = 0
+    device: str = "auto"  # a CUDA device when present, else the CPU
+    threads: int | None = 1  # CPU threads while training: batches of 8 gain nothing from more
+
+    def __post_init__(self) -> None:
+        if self.lr <= 0 or self.batch_size < 2 or self.max_epochs < 1 or self.patience < 1:
+            raise ValueError("lr > 0, batch_size >= 2, max_epochs >= 1 and patience >= 1")
+        if self.anchors not in ("step", "onset"):
+            raise ValueError(f"anchors must be 'step' or 'onset', got {self.anchors!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        return config_from_dict(cls, data, "training config")
+
+
+# --- data ----------------------------------------------------------------------------------------
+
+
+@dataclass
+class EpisodeData:
+    """One episode's per-frame features, timeline and annotations, loaded once."""
+
+    key: EpisodeKey
+    features: Features
+    timeline: Timeline
+    annotations: np.ndarray | None
+
+    def windows(self, config: FeatureConfig, anchors: Anchors = "step") -> LabelledWindows:
+        return event_windows(
+            self.features.with_window(config.k, config.l),
+            self.timeline,
+            self.timeline.clock_offset,
+            anchors,
+            self.annotations,
+        )
+
+    def objects(self) -> list[str | None]:
+        return [e.object for e in self.timeline.events()]
+
+
+def load_episodes(
+    dataset: Dataset, config: FeatureConfig, progress: Callable[[Iterable], Iterable] | None = None
+) -> dict[EpisodeKey, EpisodeData]:
+    """Features of every episode (window sizes can change later without recomputing)."""
+    out = {}
+    refs = dataset.episodes()
+    for ref in progress(refs) if progress else refs:
+        ann = ref.annotations()
+        out[(ref.participant, ref.name)] = EpisodeData(
+            (ref.participant, ref.name), extract(ref.frames(), config), ref.timeline(),
+            None if ann is None else ann[1],
+        )  # fmt: skip
+    return out
+
+
+# --- splits --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Part:
+    """An episode, or one half of its events, in a split."""
+
+    key: EpisodeKey
+    half: Half | None = None
+
+
+@dataclass(frozen=True)
+class Fold:
+    target: str
+    validation: Part
+    test: tuple[Part, ...]
+    train: tuple[Part, ...]
+
+
+def holdout_split(episodes: dict[str, list[str]], seed: int) -> dict[str, str]:
+    """One random episode per participant, for the final evaluation only."""
+    rng = np.random.default_rng([seed, 0x401D])
+    out = {}
+    for pid in sorted(episodes):
+        names = episodes[pid]
+        if len(names) < 2:
+            raise ValueError(
+                f"participant {pid} has {len(names)} episode(s): the split needs"
+                " at least 2 (one is held out)"
+            )
+        out[pid] = names[int(rng.integers(len(names)))]
+    return out
+
+
+def _test_halves(episodes, holdout, rng, exclude: dict[str, str]) -> dict[str, Part]:
+    out = {}
+    for pid in sorted(episodes):
+        free = [e for e in episodes[pid] if e != holdout[pid] and e != exclude.get(pid)]
+        if not free:
+            continue
+        name = free[int(rng.integers(len(free)))]
+        out[pid] = Part((pid, name), "first" if rng.random() < 0.5 else "second")
+    return out
+
+
+def _train_parts(episodes, holdout, used: dict[str, list[Part]]) -> tuple[Part, ...]:
+    parts = []
+    for pid in sorted(episodes):
+        for name in episodes[pid]:
+            if name == holdout[pid]:
+                continue
+            taken = [p for p in used.get(pid, []) if p.key[1] == name]
+            if not taken:
+                parts.append(Part((pid, name)))
+            elif all(p.half is not None for p in taken) and len(taken) == 1:
+                other: Half = "second" if taken[0].half == "first" else "first"
+                parts.append(Part((pid, name), other))
+    return tuple(parts)
+
+
+def participant_folds(
+    episodes: dict[str, list[str]], holdout: dict[str, str], seed: int
+) -> list[Fold]:
+    """The per-participant folds used for model selection (see the module docstring)."""
+    rng = np.random.default_rng([seed, 0xF01D])
+    folds = []
+    for target in sorted(episodes):
+        rest = [e for e in episodes[target] if e != holdout[target]]
+        if len(rest) < 2:
+            raise ValueError(
+                f"participant {target}: folds need 3 episodes (holdout, validation,"
+                f" test half), found {len(episodes[target])}"
+            )
+        validation = Part((target, rest[int(rng.integers(len(rest)))]))
+        tests = _test_halves(episodes, holdout, rng, {target: validation.key[1]})
+        used: dict[str, list[Part]] = {p: [t] for p, t in tests.items()}
+        used.setdefault(target, []).append(validation)
+        train = _train_parts(episodes, holdout, used)
+        folds.append(Fold(target, validation, tuple(tests.values()), train))
+    return folds
+
+
+def final_split(
+    episodes: dict[str, list[str]], holdout: dict[str, str], seed: int
+) -> tuple[tuple[Part, ...], tuple[Part, ...]]:
+    """(train, test) for the final model: test halves decide early stopping."""
+    rng = np.random.default_rng([seed, 0xF1A1])
+    tests = _test_halves(episodes, holdout, rng, {})
+    train = _train_parts(episodes, holdout, {p: [t] for p, t in tests.items()})
+    return train, tuple(tests.values())
+
+
+def gather(
+    parts: Iterable[Part],
+    data: dict[EpisodeKey, EpisodeData],
+    config: FeatureConfig,
+    anchors: Anchors = "step",
+) -> LabelledWindows:
+    chunks = []
+    for part in parts:
+        w = data[part.key].windows(config, anchors)
+        if part.half is not None:
+            n = len(data[part.key].timeline.events())
+            first = w.event < (n + 1) // 2
+            w = w.subset(first if part.half == "first" else ~first)
+        chunks.append(w)
+    return LabelledWindows.concatenate(chunks)
+
+
+# --- fitting -------------------------------------------------------------------------------------
+
+
+@dataclass
+class FitResult:
+    network: ReactionMapping
+    history: list[dict[str, float]] = field(default_factory=list)  # one row per epoch
+    best_epoch: int = 0
+    seconds: float = 0.0
+
+
+def _tensors(w: LabelledWindows, device):
+    aux = None if w.aux is None else torch.as_tensor(w.aux.reshape(len(w), -1), device=device)
+    return (
+        torch.as_tensor(w.fau, device=device),
+        torch.as_tensor(w.head, device=device),
+        torch.as_tensor(w.label, device=device),
+        aux,
+    )
+
+
+def fit(
+    train: LabelledWindows,
+    test: LabelledWindows,
+    mapping: MappingConfig,
+    config: TrainConfig,
+    progress: Callable[[int], Any] | None = None,
+) -> FitResult:
+    """Train with class-balanced sampling and Adam; keep the epoch with the lowest test loss
+    (3-class cross-entropy on ``test``, which must not be the set the result is judged on)."""
+    if len(train) < config.batch_size or len(test) == 0:
+        raise ValueError(f"too little data: {len(train)} training and {len(test)} test windows")
+    threads = torch.get_num_threads()
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    try:
+        return _fit(train, test, mapping, config, progress)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _fit(train, test, mapping, config, progress) -> FitResult:
+    torch.manual_seed(config.seed)
+    generator = torch.Generator().manual_seed(config.seed)
+    device = pick_device(config.device)
+    net = ReactionMapping(mapping).to(device)
+    # fused: one kernel for all parameters; the per-tensor loop dominated small-batch steps
+    opt = torch.optim.Adam(
+        net.parameters(), lr=config.lr, weight_decay=config.weight_decay, fused=True
+    )
+    fau, head, labels, aux = _tensors(train, device)
+    t_fau, t_head, t_labels, _ = _tensors(test, device)
+    use_aux = mapping.aux_per_frame > 0 and aux is not None
+    counts = np.bincount(train.label, minlength=3).astype(np.float64)
+    weights = torch.as_tensor(1.0 / np.maximum(counts, 1)[train.label])  # balanced classes
+    per_epoch = config.epoch_windows or len(train)
+    result = FitResult(net)
+    best, best_state, waited = np.inf, None, 0
+    start = time.perf_counter()
+    for epoch in range(config.max_epochs):
+        net.train()
+        order = torch.multinomial(weights, per_epoch, replacement=True, generator=generator)
+        losses = []
+        for batch in order.split(config.batch_size):
+            if len(batch) < 2:  # BatchNorm needs two samples
+                continue
+            batch = batch.to(device)
+            logits, aux_out = net(fau[batch], head[batch])
+            loss, _ = mapping_loss(
+                logits,
+                labels[batch],
+                aux_out if use_aux else None,
+                aux[batch] if use_aux else None,
+                config.lambda1,
+                config.lambda2,
+            )
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(loss.detach())
+        test_ce = cross_entropy(net, t_fau, t_head, t_labels)
+        result.history.append(
+            {
+                "epoch": epoch + 1,
+                "train_loss": float(torch.stack(losses).mean()),
+                "test_ce": test_ce,
+            }
+        )
+        if progress:
+            progress(epoch + 1)
+        if test_ce < best - 1e-4:
+            best, best_state, waited = test_ce, copy.deepcopy(net.state_dict()), 0
+            result.best_epoch = epoch + 1
+        else:
+            waited += 1
+            if waited >= config.patience:
+                break
+    if best_state is not None:
+        net.load_state_dict(best_state)
+    net.eval()
+    result.seconds = time.perf_counter() - start
+    return result
+
+
+@torch.inference_mode()
+def cross_entropy(net: ReactionMapping, fau, head, labels) -> float:
+    net.eval()
+    total, n = 0.0, len(labels)
+    for s in range(0, n, 4096):
+        logits, _ = net(fau[s : s + 4096], head[s : s + 4096])
+        total += float(
+            torch.nn.functional.cross_entropy(logits, labels[s : s + 4096], reduction="sum")
+        )
+    return total / max(n, 1)
+
+
+def validation_loss(model: MappingModel, windows: LabelledWindows) -> float:
+    device = next(model.network.parameters()).device
+    f, h, y, _ = _tensors(windows, device)
+    return cross_entropy(model.network, f, h, y)
+
+
+# --- putting it together -------------------------------------------------------------------------
+
+
+def episodes_by_participant(data: dict[EpisodeKey, EpisodeData]) -> dict[str, list[str]]:
+    out: dict[str, list[str]] = {}
+    for pid, name in data:
+        out.setdefault(pid, []).append(name)
+    return out
+
+
+def mapping_for(
+    features: FeatureConfig, data: dict[EpisodeKey, EpisodeData], **sizes: Any
+) -> MappingConfig:
+    """A MappingConfig that fits the features (window, aux only where annotated)."""
+    annotated = all(d.annotations is not None for d in data.values())
+    base = MappingConfig(window=features.window, n_head=features.n_head)
+    if not annotated:
+        base = replace(base, aux_per_frame=0)
+    return replace(base, **sizes)
+
+
+def cross_validate(
+    data: dict[EpisodeKey, EpisodeData],
+    features: FeatureConfig,
+    mapping: MappingConfig,
+    config: TrainConfig,
+    holdout: dict[str, str],
+    folds: Iterable[Fold] | None = None,
+    on_fold: Callable[[int, float], None] | None = None,
+) -> dict[str, Any]:
+    """Mean validation loss over per-participant folds (the model-selection score)."""
+    episodes = episodes_by_participant(data)
+    folds = list(folds) if folds is not None else participant_folds(episodes, holdout, config.seed)
+    scores = {}
+    epochs = []
+    for i, fold in enumerate(folds):
+        train = gather(fold.train, data, features, config.anchors)
+        test = gather(fold.test, data, features, config.anchors)
+        val = gather([fold.validation], data, features, config.anchors)
+        result = fit(train, test, mapping, replace(config, seed=config.seed + i))
+        model = MappingModel(result.network, features)
+        scores[fold.target] = validation_loss(model, val)
+        epochs.append(result.best_epoch)
+        if on_fold:
+            on_fold(i, scores[fold.target])
+    return {
+        "mean_validation_ce": float(np.mean(list(scores.values()))),
+        "per_participant": scores,
+        "best_epochs": epochs,
+    }
+
+
+def train_final(
+    data: dict[EpisodeKey, EpisodeData],
+    features: FeatureConfig,
+    mapping: MappingConfig,
+    config: TrainConfig,
+    holdout: dict[str, str],
+    progress: Callable[[int], Any] | None = None,
+) -> tuple[MappingModel, FitResult, dict[str, Any]]:
+    """The final model: every non-holdout episode trains, except the test halves."""
+    train_parts, test_parts = final_split(episodes_by_participant(data), holdout, config.seed)
+    train = gather(train_parts, data, features, config.anchors)
+    test = gather(test_parts, data, features, config.anchors)
+    result = fit(train, test, mapping, config, progress)
+    split = {
+        "holdout": dict(holdout),
+        "train": [[*p.key, p.half] for p in train_parts],
+        "test": [[*p.key, p.half] for p in test_parts],
+        "windows": {"train": len(train), "test": len(test)},
+        "dropped_windows": train.dropped,
+    }
+    return MappingModel(result.network, features), result, split
