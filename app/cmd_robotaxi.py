@@ -82,6 +82,12 @@ def register(commands: argparse._SubParsersAction) -> None:
     )
     watch.add_argument("--agent", choices=("mixed", "random", "planner"), default="mixed")
     watch.add_argument(
+        "--mixed-rule", choices=("switch", "redraw"), default="switch",
+        help="how the mixed agent changes planner (probability 0.1 per step): switch to one of"
+             " the other two (default; matches the recorded episodes) or redraw among all"
+             " three (the thesis's wording)",
+    )  # fmt: skip
+    watch.add_argument(
         "--rewards",
         type=parse_rewards,
         default=None,
@@ -176,7 +182,7 @@ def _make_agent(args: argparse.Namespace, level):
     from robotaxi.agents import MixedAgent, PlannerAgent, RandomAgent
 
     if args.agent == "mixed":
-        return MixedAgent(level)
+        return MixedAgent(level, rule=args.mixed_rule)
     if args.agent == "random":
         return RandomAgent()
     return PlannerAgent(level, {**level.rewards, **(args.rewards or {})})
