@@ -13,44 +13,11 @@ from dataclasses import dataclass
 import numpy as np
 
 AU_R_IDS: tuple[str, ...] = (
-    "01",
-    "02",
-    "04",
-    "05",
-    "06",
-    "07",
-    "09",
-    "10",
-    "12",
-    "14",
-    "15",
-    "17",
-    "20",
-    "23",
-    "25",
-    "26",
-    "45",
-)
-AU_C_IDS: tuple[str, ...] = (
-    "01",
-    "02",
-    "04",
-    "05",
-    "06",
-    "07",
-    "09",
-    "10",
-    "12",
-    "14",
-    "15",
-    "17",
-    "20",
-    "23",
-    "25",
-    "26",
-    "28",
-    "45",
-)
+    "01", "02", "04", "05", "06", "07", "09", "10", "12", "14", "15", "17", "20", "23", "25",
+    "26", "45",
+)  # fmt: skip
+# presences: the same action units plus AU28 (lip suck), in OpenFace's order
+AU_C_IDS: tuple[str, ...] = (*AU_R_IDS[:-1], "28", AU_R_IDS[-1])
 AU_R_COLUMNS: tuple[str, ...] = tuple(f"AU{i}_r" for i in AU_R_IDS)
 """17 action-unit intensities, 0 (absent) to 5 (maximal)."""
 AU_C_COLUMNS: tuple[str, ...] = tuple(f"AU{i}_c" for i in AU_C_IDS)

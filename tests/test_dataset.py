@@ -13,27 +13,23 @@ from reaction.dataset import Dataset, DatasetWriter, check_dataset
 from reaction.schema import FrameStream
 from reaction.timeline import Step, Timeline
 
+SMALL = [
+    "simulate-dataset",
+    "--participants",
+    "3",
+    "--episodes",
+    "2",
+    "--pool",
+    "3",
+    "--seed",
+    "11",
+]
+
 
 @pytest.fixture(scope="module")
 def small(tmp_path_factory):
     root = tmp_path_factory.mktemp("ds") / "small"
-    assert (
-        main(
-            [
-                "simulate-dataset",
-                "--participants",
-                "3",
-                "--episodes",
-                "2",
-                "--pool",
-                "3",
-                "--seed",
-                "11",
-                str(root),
-            ]
-        )
-        == 0
-    )
+    assert main([*SMALL, str(root)]) == 0
     return root
 
 
@@ -61,23 +57,7 @@ def test_simulated_dataset_has_the_documented_layout(small):
 
 def test_same_seed_same_dataset(small, tmp_path):
     again = tmp_path / "again"
-    assert (
-        main(
-            [
-                "simulate-dataset",
-                "--participants",
-                "3",
-                "--episodes",
-                "2",
-                "--pool",
-                "3",
-                "--seed",
-                "11",
-                str(again),
-            ]
-        )
-        == 0
-    )
+    assert main([*SMALL, str(again)]) == 0
     for rel in ("P03/episode_2/frames.csv", "P01/episode_1/timeline.json"):
         assert (small / rel).read_bytes() == (again / rel).read_bytes()
 
