@@ -423,9 +423,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     if args.ablations:
         report["ablations"] = {}
         meta = model.metadata
-        if "split" not in meta or _holdout_for(model, dataset, data)[0] != meta["split"].get(
-            "holdout"
-        ):
+        if "split" not in meta or holdout != meta["split"].get("holdout"):
             return _fail(
                 "ablations retrain on the model's own training dataset: evaluate it on that dataset"
             )

@@ -117,7 +117,7 @@ def event_windows(
         k: [] for k in ("fau", "head", "label", "event", "face", "time", "aux")
     }
     dropped = {"not_covered": 0, "face_lost": 0, "no_frames": 0}
-    offsets = c.pool_size - 1 + c.pool_stride * np.arange(-c.k, c.l + 1)
+    offsets = c.window_ends
     for e, frames in event_anchors(features, timeline, clock_offset, anchors):
         if not frames:
             dropped["no_frames"] += 1

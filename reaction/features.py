@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import json
 from collections import deque
-from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -69,6 +68,11 @@ class FeatureConfig:
     def window(self) -> int:
         """Pooled frames per window (k + 1 + l)."""
         return self.k + 1 + self.l
+
+    @property
+    def window_ends(self) -> np.ndarray:
+        """Offsets from a window's anchor frame to the last raw frame of each of its pools."""
+        return self.pool_size - 1 + self.pool_stride * np.arange(-self.k, self.l + 1)
 
     @property
     def n_head(self) -> int:
@@ -116,7 +120,7 @@ class Features:
         """The window whose event frame pools raw frames [anchor, anchor + pool_size), or None
         when the stream does not cover it."""
         c = self.config
-        ends = anchor + c.pool_size - 1 + c.pool_stride * np.arange(-c.k, c.l + 1)
+        ends = anchor + c.window_ends
         if ends[0] < c.pool_size - 1 or ends[-1] >= len(self):
             return None
         return Window(
@@ -349,15 +353,12 @@ class StreamingExtractor:
         self.frames_seen += 1
         return fau, pooled_head, face
 
-    def extend(self, frames: Iterable[Frame]) -> Iterator[tuple[np.ndarray, np.ndarray, float]]:
-        for f in frames:
-            yield self.push(f)
 
     def window_at(self, anchor: int) -> Window | None:
         """The window anchored at absolute raw frame ``anchor`` (0 = first frame pushed), if
         all its frames have arrived and are still buffered."""
         c = self.config
-        ends = anchor + c.pool_size - 1 + c.pool_stride * np.arange(-c.k, c.l + 1)
+        ends = anchor + c.window_ends
         first_kept = self.frames_seen - len(self._t)
         if ends[0] < max(first_kept, c.pool_size - 1) or ends[-1] >= self.frames_seen:
             return None

@@ -355,6 +355,12 @@ def mapping_for(
     return replace(base, **sizes)
 
 
+def _fit_parts(train_parts, test_parts, data, features, mapping, config, progress=None):
+    train = gather(train_parts, data, features, config.anchors)
+    test = gather(test_parts, data, features, config.anchors)
+    return fit(train, test, mapping, config, progress), train, test
+
+
 def cross_validate(
     data: dict[EpisodeKey, EpisodeData],
     features: FeatureConfig,
@@ -370,10 +376,9 @@ def cross_validate(
     scores = {}
     epochs = []
     for i, fold in enumerate(folds):
-        train = gather(fold.train, data, features, config.anchors)
-        test = gather(fold.test, data, features, config.anchors)
+        fold_config = replace(config, seed=config.seed + i)
+        result, _, _ = _fit_parts(fold.train, fold.test, data, features, mapping, fold_config)
         val = gather([fold.validation], data, features, config.anchors)
-        result = fit(train, test, mapping, replace(config, seed=config.seed + i))
         model = MappingModel(result.network, features)
         scores[fold.target] = validation_loss(model, val)
         epochs.append(result.best_epoch)
@@ -396,9 +401,9 @@ def train_final(
 ) -> tuple[MappingModel, FitResult, dict[str, Any]]:
     """The final model: every non-holdout episode trains, except the test halves."""
     train_parts, test_parts = final_split(episodes_by_participant(data), holdout, config.seed)
-    train = gather(train_parts, data, features, config.anchors)
-    test = gather(test_parts, data, features, config.anchors)
-    result = fit(train, test, mapping, config, progress)
+    result, train, test = _fit_parts(
+        train_parts, test_parts, data, features, mapping, config, progress
+    )
     split = {
         "holdout": dict(holdout),
         "train": [[*p.key, p.half] for p in train_parts],

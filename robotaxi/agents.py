@@ -118,6 +118,7 @@ class MixedAgent:
         self.switch_prob, self.rule = switch_prob, rule
         self.planners = [PlannerAgent(level, mixed_mode_rewards(t), gamma) for t in OBJECT_TYPES]
         self.mode = 0
+        self._first = True  # no switch before the first action
         self._rng = np.random.default_rng()
 
     def reset(self, seed: int | None = None) -> None:

@@ -18,7 +18,17 @@ import numpy as np
 
 from robotaxi.episode import Episode
 from robotaxi.level import OBJECT_TYPES, Cell, Heading, Level, ObjectType
-from robotaxi.rules import ACTIONS, BODY, HEAD, WALL, State, StepResult, move, transition
+from robotaxi.rules import (
+    ACTIONS,
+    BODY,
+    HEAD,
+    WALL,
+    State,
+    StepResult,
+    move,
+    next_spawn_counters,
+    transition,
+)
 
 DEFAULT_REWARDS: dict[ObjectType, float] = {
     ObjectType.PASSENGER: 6.0,
@@ -365,7 +375,7 @@ def verify_record(
                     f"from {state.head} heading {state.heading.name}, punch={nxt.punch}",
                 )
             )
-            counters = _counters_after(level, state)
+            counters = next_spawn_counters(level, state)
             continue
         placer = _RecordedPlacement(level, state, target, action)
         result = transition(level, state, action, placer)
@@ -385,13 +395,6 @@ def verify_record(
         mismatches.append(Mismatch(record.n_steps, "end", "end=True", "end=False"))
     mismatches.extend(_check_stats(record))
     return Verification(record, level, inferred, mismatches)
-
-
-def _counters_after(level: Level, state: State) -> tuple[int, ...]:
-    out = []
-    for t, c in zip(OBJECT_TYPES, state.spawn_counters, strict=True):
-        out.append(c + 1 if state.count(t) < level.counts[t] else 0)
-    return tuple(out)
 
 
 class _RecordedPlacement:

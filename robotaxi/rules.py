@@ -129,31 +129,36 @@ def _empty_cells(
     return [c for c in level.road_cells if c not in objects and c != head and c != body]
 
 
+def next_spawn_counters(level: Level, state: State) -> tuple[int, ...]:
+    """The respawn counters after the start of the next step: +1 for a type below its count,
+    0 for a full one. The counter is not reset by the spawn that refills a type, only at the
+    start of a step that finds the type full: so a type taken twice in a row is refilled 3
+    steps after the first pickup and again on the very next step."""
+    return tuple(
+        c + 1 if state.count(t) < level.counts[t] else 0
+        for t, c in zip(OBJECT_TYPES, state.spawn_counters, strict=True)
+    )
+
+
 def transition(level: Level, state: State, action: int, place: Place) -> StepResult:
     """Apply one step of the rules: respawn, then move, then pickup."""
     objects = dict(state.objects)
-    counters = list(state.spawn_counters)
+    counters = next_spawn_counters(level, state)
     spawned: list[tuple[ObjectType, Cell]] = []
-    # Respawn, before the move. The counter is not reset by the spawn that refills a type,
-    # only at the start of a step that finds the type full: so a type taken twice in a row
-    # is refilled 3 steps after the first pickup and again on the very next step.
-    for i, t in enumerate(OBJECT_TYPES):
-        if sum(1 for o in objects.values() if o == t) < level.counts[t]:
-            counters[i] += 1
-            if counters[i] >= level.respawn_delay:
-                empty = _empty_cells(level, objects, state.head, state.body)
-                if empty:
-                    cell = place(t, empty)
-                    objects[cell] = t
-                    spawned.append((t, cell))
-        else:
-            counters[i] = 0
+    # Respawn, before the move: one object per type whose counter has reached the delay.
+    for t, counter in zip(OBJECT_TYPES, counters, strict=True):
+        if counter >= level.respawn_delay and state.count(t) < level.counts[t]:
+            empty = _empty_cells(level, objects, state.head, state.body)
+            if empty:
+                cell = place(t, empty)
+                objects[cell] = t
+                spawned.append((t, cell))
 
     head, heading, bounced = move(level, state.head, state.heading, action)
     picked = objects.pop(head, None)
     reward = float(level.rewards[picked]) if picked is not None else 0.0
     t = state.t + 1
-    new_state = State(t, head, state.head, heading, objects, tuple(counters))
+    new_state = State(t, head, state.head, heading, objects, counters)
     return StepResult(
         state=new_state,
         action=action,

@@ -69,6 +69,9 @@ def test_streaming_and_batch_give_identical_features(config):
     assert np.array_equal(fau, batch.fau)
     assert np.array_equal(head, batch.head)
     assert np.array_equal(face, batch.face)
+    # live alignment: an event's camera time -> the anchor frame, as in batch
+    assert ex.frame_index_at(stream.timestamp[500] - 1e-9) == 500
+    assert ex.frame_index_at(stream.timestamp[-1] + 1.0) is None
     for anchor in (10, 200, 500, 850):
         a, b = batch.window(anchor), ex.window_at(anchor)
         assert (a is None) == (b is None)
