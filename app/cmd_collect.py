@@ -18,6 +18,7 @@ from typing import Any
 
 from app.argtypes import POSITIVE_INT, SEED, float_in, int_in
 from app.errors import EXIT_INTERRUPTED, EXIT_OK, CommandError, warn
+from app.outputs import check_output_dir
 from app.timelines import PICKUP_PERIOD, STEP_PERIOD
 
 _MAX_JSON = 1 << 20  # a payout table or a survey is a few hundred bytes
@@ -167,7 +168,7 @@ def register(commands: argparse._SubParsersAction) -> None:
         "--screenshots",
         default=None,
         metavar="DIR",
-        help="save each screen as a PNG (the documentation's pictures)",
+        help="save each screen as a PNG (the documentation's pictures) into DIR, new or empty",
     )
     p.set_defaults(run=run)
 
@@ -287,6 +288,13 @@ def run(args: argparse.Namespace) -> int:
         if other is not None and Path(other).resolve() == store_path.resolve():
             raise CommandError(store_path, f"the store is also the {option} input")
     level = load_level(cfg.level)
+    if args.screenshots is not None:
+        # new or empty, like every output folder: two runs' screens are never mixed
+        check_output_dir(
+            args.screenshots,
+            inputs=[store_path, args.payout, args.survey, spec.path, args.records],
+            what="screenshot folder",
+        )
     lsl_module = _lsl() if args.lsl else None
     if not args.resume:
         _check_records(cfg)  # before the store is created: a bad line writes nothing

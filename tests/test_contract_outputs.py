@@ -8,6 +8,7 @@ file that existed before must be byte-for-byte what it was, with no temporary le
 
 from __future__ import annotations
 
+import argparse
 import os
 from pathlib import Path
 
@@ -22,14 +23,35 @@ def _default_model() -> str:
     return str(default_model_path())
 
 
-# name -> (argv with {out} for the output, kind of output: "file" or "dir", the files a
-# directory output writes, the input slots an output may collide with)
+FAST_ONLINE = ["online", "--headless", "--steps", "3", "--time-scale", "50"]
+COLLECT = [
+    "collect",
+    "--participant",
+    "P01",
+    "--headless",
+    "--time-scale",
+    "100",
+    "--practice-steps",
+    "0",
+    "--episodes",
+    "1",
+    "--steps",
+    "2",
+]
+
+# name -> (argv with {out} for the output, kind of output: "file" or "dir"). A missed check
+# starts the real work, which writes: the snapshot comparison then fails the test.
 COMMANDS: dict[str, tuple[list[str], str]] = {
     "features --out": (["features", "{csv}", "--out", "{out}"], "file"),
+    "face extract --out": (["face", "extract", "{video}", "--out", "{out}"], "file"),
+    "face extract --preview": (
+        ["face", "extract", "{video}", "--out", "{scratch}/f.csv", "--preview", "{out}"], "dir"),
     "train --out": (["train", "{dataset}", "--out", "{out}", "--max-epochs", "1"], "file"),
     "model import-original OUT": (["model", "import-original", "{original}", "{out}"], "file"),
     "model build-default --out": (["model", "build-default", "--out", "{out}"], "file"),
     "split --out": (["split", "{dataset}", "--out", "{out}"], "file"),
+    "search --out": (
+        ["search", "{dataset}", "--trials", "1", "--max-epochs", "1", "--out", "{out}"], "dir"),
     "simulate-dataset OUT": (
         ["simulate-dataset", "{out}", "--participants", "1", "--episodes", "2"], "dir"),
     "evaluate --out": (["evaluate", "{model}", "{dataset}", "--out", "{out}"], "dir"),
@@ -37,21 +59,54 @@ COMMANDS: dict[str, tuple[list[str], str]] = {
     "robotaxi watch --screenshots": (
         ["robotaxi", "watch", "--headless", "--step-period", "0", "--max-steps", "2",
          "--screenshots", "{out}"], "dir"),
+    "robotaxi watch --out": (
+        ["robotaxi", "watch", "--headless", "--step-period", "0", "--max-steps", "2",
+         "--out", "{out}"], "dir"),
+    "robotaxi play --screenshots": (
+        ["robotaxi", "play", "--step-period", "0", "--max-steps", "2", "--screenshots", "{out}"],
+        "dir"),
+    "online --out": ([*FAST_ONLINE, "--out", "{out}"], "dir"),
+    "online --store": ([*FAST_ONLINE, "--out", "{scratch}/s", "--store", "{out}"], "file"),
+    "node recorder --out": (["node", "recorder", "--session", "s", "--out", "{out}"], "dir"),
+    "replay --out": (["replay", "{dataset}", "--no-rrd", "--out", "{out}"], "dir"),
+    "export OUT": (["export", "{store}", "{out}"], "dir"),
+    "collect --store": ([*COLLECT, "--store", "{out}"], "file"),
+    "collect --screenshots": ([*COLLECT, "--store", "{scratch}/c.db", "--screenshots", "{out}"],
+                              "dir"),
 }  # fmt: skip
 
 # which input an output may be pointed at, per command
 INPUTS: dict[str, list[str]] = {
     "features --out": ["csv"],
+    "face extract --out": ["video"],
     "train --out": ["dataset/dataset.json", "dataset/P01/participant.json"],
     "model import-original OUT": ["original"],
     "split --out": ["dataset/dataset.json"],
+    "search --out": ["dataset"],
     "evaluate --out": ["dataset"],
     "evaluate-priors --out": ["dataset"],
+    "replay --out": ["dataset"],
+    "export OUT": ["store"],
 }
 
 
+@pytest.fixture(scope="module")
+def originals(tmp_path_factory):
+    """Inputs that take a while to make, made once: a short video and a filled study store."""
+    from app.stage1 import SimulationConfig
+    from app.study.export import simulate_into_store
+    from app.study.store import Store
+    from reaction.face.synthetic import SyntheticConfig, make_test_video
+
+    d = tmp_path_factory.mktemp("originals")
+    make_test_video(d / "face.mp4", config=SyntheticConfig(script=(("neutral", 0.5),)))
+    with Store.open(d / "station.db") as s:
+        simulate_into_store(s, SimulationConfig(participants=2, episodes=2, pool=2, seed=5))
+    return d
+
+
 @pytest.fixture
-def inputs(tmp_path, tiny_dataset, shared):
+def inputs(tmp_path, tiny_dataset, shared, originals):
     """Private copies of every input, so that a command that destroys one is caught."""
     import shutil
 
@@ -61,11 +116,17 @@ def inputs(tmp_path, tiny_dataset, shared):
     shutil.copytree(tiny_dataset, d / "dataset")
     shutil.copy(_default_model(), d / "model.pt")
     shutil.copy(shared("anchor_models", "best_model.pkl"), d / "original.pkl")
+    shutil.copy(originals / "face.mp4", d / "face.mp4")
+    shutil.copy(originals / "station.db", d / "station.db")
+    (tmp_path / "scratch").mkdir()
     return {
         "csv": str(d / "in.csv"),
         "dataset": str(d / "dataset"),
         "model": str(d / "model.pt"),
         "original": str(d / "original.pkl"),
+        "video": str(d / "face.mp4"),
+        "store": str(d / "station.db"),
+        "scratch": str(tmp_path / "scratch"),
     }
 
 
@@ -109,7 +170,7 @@ def _targets(tmp_path: Path, kind: str) -> dict[str, Path]:
 HOSTILE = ["existing", "symlink to a file", "fifo", "device", "under a file"]
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(90)
 @pytest.mark.parametrize("target", HOSTILE)
 @pytest.mark.parametrize("name", list(COMMANDS))
 def test_no_output_destroys_anything(name, target, tmp_path, inputs, cli):
@@ -146,3 +207,32 @@ def test_features_force_replaces_and_sidecars_never_collide(tmp_path, cli):
     assert out.read_text().startswith("timestamp")
     assert len(list(tmp_path.iterdir())) == 2  # the output and its config sidecar
     assert not list(tmp_path.glob(".*"))
+
+
+def test_the_table_covers_every_output_of_every_sub_command():
+    """Each option or argument that names something a command writes has rows above."""
+    from app.cli import build_parser
+
+    def writers(parser, prefix):
+        subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        if subs:
+            for name, sub in subs[0].choices.items():
+                yield from writers(sub, [*prefix, name])
+            return
+        for a in parser._actions:
+            if a.dest in WRITES.get(" ".join(prefix), ("out", "screenshots", "preview")):
+                yield " ".join([*prefix, a.option_strings[0] if a.option_strings else "OUT"])
+
+    found = set(writers(build_parser(), []))
+    # 'node NAME' parses its own options; the recorder is the node that writes
+    found.add("node recorder --out")
+    assert found, "no writing option found: the walk above no longer matches argparse"
+    assert found - set(COMMANDS) == set(), f"no output rows for {sorted(found - set(COMMANDS))}"
+
+
+# per command, the destinations (argparse dest) that are outputs, where not the usual ones
+WRITES = {
+    "online": ("out", "store"),
+    "collect": ("store", "screenshots"),
+    "export": ("paths",),
+}
