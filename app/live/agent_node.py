@@ -34,7 +34,7 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from app.argtypes import NON_NEGATIVE_FLOAT
+from app.argtypes import float_in
 from app.errors import CommandError
 from app.live.bus import BusConfig, Publishers, bus_config_from_args, open_session
 from app.live.learner import POLICIES, OnlineLearner
@@ -85,7 +85,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     g.add_argument(
         "--end-grace",
-        type=NON_NEGATIVE_FLOAT,
+        type=float_in(0, 60),  # longer would hold a finished session open for nothing
         default=DEFAULT_END_GRACE,
         metavar="SECONDS",
         help="after End, wait this long (game time) for the frames the last events need"

@@ -38,7 +38,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from app.argtypes import NON_NEGATIVE_INT, POSITIVE_FLOAT, SEED, float_in
+from app.argtypes import NON_NEGATIVE_INT, SEED, float_in
 from app.errors import EXIT_OK
 from app.live.bus import Publishers, bus_config_from_args, open_session
 from app.live.clock import OffsetEstimate, estimate_offset
@@ -116,7 +116,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--remeasure",
-        type=POSITIVE_FLOAT,
+        type=float_in(0, 3600, lo_open=True),
         default=2.0,
         metavar="SECONDS",
         help="real seconds between clock-offset measurements (default 2)",
