@@ -24,8 +24,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from app.argtypes import POSITIVE_INT
-from app.errors import EXIT_INTERRUPTED, EXIT_OK, CommandError
+from app.argtypes import POSITIVE_INT, SEED
+from app.errors import EXIT_INTERRUPTED, EXIT_OK, CommandError, warn
 
 
 def register(commands: argparse._SubParsersAction) -> None:
@@ -74,6 +74,19 @@ def register(commands: argparse._SubParsersAction) -> None:
         default="batch",
         help="recordings: score events as `empathic evaluate` does (batch, default) or"
         " through the live agent's learner (stream)",
+    )
+    p.add_argument(
+        "--seed",
+        type=SEED,
+        default=0,
+        help="recordings: breaks ties for the reported MAP ranking (default 0; each episode"
+        " gets its own stream)",
+    )
+    p.add_argument(
+        "--include-trained",
+        action="store_true",
+        help="a dataset: also replay the episodes the mapping trained or early-stopped on"
+        " (left out by default: their tau flatters it); they are marked in the output",
     )
     p.add_argument("--out", type=Path, default=None, metavar="DIR", help="write the report here")
     p.add_argument("--no-rrd", action="store_true", help="with --out: no .rrd files")
@@ -214,12 +227,25 @@ def run(args: argparse.Namespace) -> int:
             models[key] = load_model(None if key == "default" else key)  # ModelFileError
         return models[key]
 
+    import numpy as np
     import torch
     from tqdm import tqdm
 
+    trained = _trained_labels(args, model_for(args.model)) if Path(args.source).is_dir() else set()
+    if trained and not args.include_trained:
+        kept = [i for i in items if i[1].label not in trained]
+        warn(
+            f"{args.source}: left out {len(items) - len(kept)} episode(s) the mapping trained or"
+            " early-stopped on (their tau would flatter it); --include-trained replays them"
+        )
+        if not kept:
+            raise CommandError(args.source, "every episode to replay is one the mapping trained on")
+        items = kept
     torch.set_num_threads(1)  # one event's few windows gain nothing from more threads
     replays, recordings = [], []
-    for item in tqdm(items, desc="replaying", unit="episode", disable=len(items) < 3):
+    seeds = np.random.SeedSequence(args.seed).spawn(len(items))
+    for item, seed in zip(tqdm(items, desc="replaying", unit="episode", disable=len(items) < 3),
+                          seeds, strict=True):  # fmt: skip
         if item[0] == "agent":
             _, messages, settings, label, src = item
             model = model_for(args.model if args.model is not None else settings.model)
@@ -227,13 +253,25 @@ def run(args: argparse.Namespace) -> int:
             recordings.append(None)
         else:
             rec = item[1]
-            r = rp.replay_recording(rec, model_for(args.model), prior, engine=args.engine)
+            r = rp.replay_recording(
+                rec, model_for(args.model), prior, engine=args.engine, seed=seed
+            )
+            if rec.label in trained:
+                r.info["trained_on"] = True  # in the report: this tau flatters the mapping
             recordings.append(rec)
         replays.append(r)
         _print_line(r)
     if args.out is not None:
         _write(args, replays, recordings)
     return EXIT_OK
+
+
+def _trained_labels(args: argparse.Namespace, model: Any) -> set[str]:
+    """'participant/episode' labels of the dataset's episodes the mapping trained on."""
+    from app.cmd_train import trained_episodes
+    from reaction.dataset import Dataset
+
+    return {f"{p}/{e}" for p, e in trained_episodes(model, Dataset.open(args.source))}
 
 
 def _label(item: Any) -> str:
@@ -245,6 +283,8 @@ def _print_line(r: Any) -> None:
     tau = "" if s["tau"] is None else f", tau {s['tau']:+.2f}"
     tied = f" (tied with {len(s['tied']) - 1} more)" if len(s["tied"]) > 1 else ""
     speed = f", {s['speedup']:.0f}x real time" if s["speedup"] else ""
+    if s.get("info", {}).get("trained_on"):
+        speed += "; the mapping trained on this episode"
     print(
         f"{s['label']}: {s['steps']} steps, return {s['return']:+g}, {s['usable_events']} of"
         f" {s['events']} events scored; MAP {s['map_ranking']}{tied}{tau}"
@@ -261,6 +301,8 @@ def _write(args: argparse.Namespace, replays: list[Any], recordings: list[Any]) 
         "model": args.model,
         "prior": args.prior,
         "engine": args.engine,
+        "seed": args.seed,
+        "include_trained": args.include_trained,
         "command": ["empathic", *sys.argv[1:]] if sys.argv else [],
     }
     out = Path(args.out)

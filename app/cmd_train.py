@@ -728,6 +728,30 @@ def model_split(meta: dict[str, Any]):
     return None
 
 
+def _same_participants(meta: dict[str, Any], dataset: Any, participants: Any) -> set[str]:
+    """The participants of ``dataset`` whose data is the model's own training data: the same
+    participant fingerprint, or (for models that record only one) the same dataset's."""
+    from reaction.split import dataset_fingerprints
+
+    fingerprint, prints = dataset_fingerprints(dataset)
+    ds = meta.get("dataset") if isinstance(meta.get("dataset"), dict) else {}
+    trained_prints = ds.get("participant_fingerprints")
+    if isinstance(trained_prints, dict):
+        return {p for p in participants if p in prints and trained_prints.get(p) == prints[p]}
+    if ds.get("fingerprint") == fingerprint:
+        return set(participants)
+    return set()
+
+
+def trained_episodes(model: Any, dataset: Any) -> set[tuple[str, str]]:
+    """(participant, episode) of ``dataset`` that the model trained or early-stopped on:
+    scoring them would flatter it."""
+    meta = model.metadata if isinstance(model.metadata, dict) else {}
+    pids = [p.id for p in dataset.participants]
+    same = _same_participants(meta, dataset, pids)
+    return {(p, e) for p, eps in _trained_episodes(meta).items() if p in same for e in eps}
+
+
 def evaluation_holdout(model, dataset, data, split=None) -> tuple[dict[str, str], str]:
     """The episode to score for every participant of ``data``, and a phrase saying which.
 
@@ -737,7 +761,7 @@ def evaluation_holdout(model, dataset, data, split=None) -> tuple[dict[str, str]
     (SplitError naming the dataset): any episode to score that the model trained on or
     early-stopped on - which is known for participants whose data is the model's own
     training data (same participant fingerprint, or the same dataset fingerprint)."""
-    from reaction.split import Split, SplitError, dataset_fingerprints, holdout_episode
+    from reaction.split import Split, SplitError, holdout_episode
     from reaction.training import episodes_by_participant
 
     meta = model.metadata if isinstance(model.metadata, dict) else {}
@@ -767,16 +791,7 @@ def evaluation_holdout(model, dataset, data, split=None) -> tuple[dict[str, str]
                 f"holdout episodes of the model's training split; {len(new)} participant(s)"
                 f" it does not record by the split rule (seed {seed})"
             )
-    # Which participants' data did the model train on? Compare content fingerprints.
-    fingerprint, prints = dataset_fingerprints(dataset)
-    ds = meta.get("dataset") if isinstance(meta.get("dataset"), dict) else {}
-    trained_prints = ds.get("participant_fingerprints")
-    if isinstance(trained_prints, dict):
-        same = {p for p in episodes if p in prints and trained_prints.get(p) == prints[p]}
-    elif ds.get("fingerprint") == fingerprint:
-        same = set(episodes)
-    else:
-        same = set()
+    same = _same_participants(meta, dataset, episodes)
     if same != set(episodes) and split is None and recorded is not None:
         which += "; participants whose data differs from the model's training data are new to it"
     trained = _trained_episodes(meta)

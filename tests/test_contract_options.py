@@ -103,6 +103,7 @@ CASES: dict[str, tuple[list[str], list[str]]] = {
     "online --lsl-wait nan": (ONLINE, ["--lsl-wait", "nan"]),
     "replay --session 0": (["replay", "{tmp}/s.db", "--out", "{out}"], ["--session", "0"]),
     "replay --time-scale -1": (REPLAY, ["--realtime", "--time-scale", "-1"]),
+    "replay --seed -1": (REPLAY, ["--seed", "-1"]),
     "collect --episodes 0": (COLLECT, ["--episodes", "0"]),
     "collect --mixed-seed -1": (COLLECT, ["--mixed-seed", "-1"]),
     "collect --step-period nan": (COLLECT, ["--step-period", "nan"]),

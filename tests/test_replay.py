@@ -272,3 +272,30 @@ def test_online_store_refuses_a_bad_participant_id_before_starting(cli, tmp_path
                        "--participant", "bad id!")  # fmt: skip
     assert code == 2 and "--participant" in err
     assert not (tmp_path / "s").exists()
+
+
+def test_a_tied_map_is_reported_by_a_fair_seeded_pick_not_the_lowest_index(model, dataset):
+    # Before any event the uniform prior ties all six: the lowest index would be the truth.
+    (rec,) = dataset_recordings(dataset, "P01", "episode_1")
+    runs = [replay_recording(rec, model, seed=s) for s in range(8)]
+    picks = [r.trajectory[0].map for r in runs]
+    assert all(r.trajectory[0].tied == tuple(range(6)) for r in runs)
+    assert len(set(picks)) >= 3, picks  # the lowest-index rule gives [0] * 8
+    assert replay_recording(rec, model, seed=3).trajectory[0].map == picks[3]  # seeded
+
+
+def test_episodes_the_mapping_trained_on_are_left_out_unless_asked(cli, tiny_dataset, tmp_path):
+    model = tmp_path / "m.pt"
+    code, _, err = cli("train", tiny_dataset, "--out", model, "--max-epochs", "1")
+    assert code == 0, err
+    code, out, err = cli("replay", tiny_dataset, "--model", model, "--out", tmp_path / "a")
+    assert code == 0, err
+    assert "left out 8 episode(s) the mapping trained or early-stopped on" in err
+    report = json.loads((tmp_path / "a" / "replay.json").read_text())
+    holdout = json.loads(model.with_name("m.pt.split.json").read_text())["holdout"]
+    assert sorted(e["label"] for e in report["episodes"]) == sorted(
+        f"{p}/{e}" for p, e in holdout.items()
+    )
+    code, out, err = cli("replay", tiny_dataset, "--model", model, "--include-trained")
+    assert code == 0, err
+    assert out.count("the mapping trained on this episode") == 8 and len(out.splitlines()) == 12

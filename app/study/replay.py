@@ -39,7 +39,7 @@ from typing import TYPE_CHECKING, Any, BinaryIO
 
 import numpy as np
 
-from belief import HYPOTHESES, Belief, Hypothesis, kendall_tau
+from belief import HYPOTHESES, Belief, Hypothesis, choose_ranking, kendall_tau
 from reaction.events import DROP_REASONS, Anchors, EventScorer, check_anchors
 from reaction.schema import FrameStream
 from reaction.timeline import Step as TimelineStep
@@ -141,9 +141,11 @@ class EventResult:
 @dataclass(frozen=True)
 class BeliefPoint:
     """The belief after ``step`` with ``events`` updates. ``map``: the MAP hypothesis reported
-    (an online replay: the agent's own pick; a recorded episode: the lowest tied index, with
-    every tied one in ``tied``); ``tau``: Kendall's tau of the MAP against the truth (ties:
-    their mean, as ``empathic evaluate``), None when the truth is unknown."""
+    (an online replay: the agent's own pick; a recorded episode: a seeded uniform pick among
+    the tied that keeps the previous pick while it stays tied, as an acting agent would - the
+    lowest index would hand every tie to the truth; every tied one is in ``tied``); ``tau``:
+    Kendall's tau of the MAP against the truth (ties: their mean, as ``empathic evaluate``),
+    None when the truth is unknown."""
 
     step: int
     events: int
@@ -209,14 +211,22 @@ def _tau(belief: Belief, truth: Hypothesis | None) -> float | None:
     return None if truth is None else belief.tau(truth, ties="mean")
 
 
-def _point(step: int, events: int, belief: Belief, truth: Hypothesis | None) -> BeliefPoint:
+def _point(
+    step: int,
+    events: int,
+    belief: Belief,
+    truth: Hypothesis | None,
+    rng: np.random.Generator,
+    previous: BeliefPoint | None,
+) -> BeliefPoint:
     tied = belief.map_ties()
+    pick = choose_ranking(belief, rng, None if previous is None else previous.map)
     return BeliefPoint(
         step=int(step),
         events=int(events),
         probs=tuple(float(p) for p in belief.probs),
         entropy=float(belief.entropy()),
-        map=int(tied[0]),
+        map=int(pick),
         tied=tuple(int(i) for i in tied),
         tau=_tau(belief, truth),
     )
@@ -263,12 +273,14 @@ def replay_recording(
     anchors: Anchors = "step",
     weight: float = 1.0,
     engine: str = "batch",
+    seed: int | np.random.SeedSequence = 0,
 ) -> EpisodeReplay:
     """Score every reward event of a recorded episode and update the belief event by event.
 
     ``engine="batch"``: :class:`EventScorer` on the whole recording's features (the path of
     ``empathic evaluate``); ``"stream"``: the frames, the clock offset and each event (sent
-    once its step has ended, as the game does) through an :class:`OnlineLearner`."""
+    once its step has ended, as the game does) through an :class:`OnlineLearner`. ``seed``
+    breaks MAP ties (see :class:`BeliefPoint`)."""
     check_anchors(anchors)
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
@@ -280,17 +292,18 @@ def replay_recording(
     else:
         results = _score_stream(rec, model, anchors)
     belief = _prior_belief(prior)
-    trajectory = [_point(0, 0, belief, truth)]
+    rng = np.random.default_rng(seed)
+    trajectory = [_point(0, 0, belief, truth, rng, None)]
     n = 0
     by_step = {e.step: e for e in events}
     for r in results:
         if r.probs is not None:
             belief.update(r.object, r.probs, weight)
             n += 1
-            trajectory.append(_point(r.step + 1, n, belief, truth))
+            trajectory.append(_point(r.step + 1, n, belief, truth, rng, trajectory[-1]))
     steps = len(rec.timeline.steps)
     if trajectory[-1].step != steps:
-        trajectory.append(_point(steps, n, belief, truth))
+        trajectory.append(_point(steps, n, belief, truth, rng, trajectory[-1]))
     ordered = sorted(results, key=lambda r: by_step[r.step].t if r.step in by_step else r.t)
     return EpisodeReplay(
         label=rec.label,
