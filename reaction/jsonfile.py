@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import stat
 from pathlib import Path
 from typing import Any
 
@@ -23,14 +24,18 @@ def read_json(
 
     Refuses (with :class:`JSONFileError`): a missing or unreadable file, one larger than
     ``max_bytes``, bytes that are not UTF-8, text that is not JSON (with line and column),
-    nesting too deep for the parser, and NaN/Infinity literals (not JSON, and never a value
-    any of our files may hold).
+    nesting too deep for the parser, NaN/Infinity literals (not JSON, and never a value
+    any of our files may hold), a key given twice in one object (which value counts would
+    be a guess), and anything but a regular file (a FIFO would block).
     """
     p = Path(path)
     try:
         if p.is_dir():
             raise JSONFileError(f"{p}: the {what} is a folder, not a file")
-        size = p.stat().st_size
+        info = p.stat()
+        if not stat.S_ISREG(info.st_mode):  # a FIFO would block the read for ever
+            raise JSONFileError(f"{p}: the {what} is not a regular file (a FIFO, socket or device)")
+        size = info.st_size
         if size > max_bytes:
             raise JSONFileError(f"{p}: the {what} is {size:,} bytes (at most {max_bytes:,})")
         raw = p.read_bytes()[: max_bytes + 1]
@@ -49,10 +54,19 @@ def _no_constants(name: str) -> Any:
     raise ValueError(f"{name} is not a JSON value")
 
 
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise ValueError(f"the key {key!r} appears twice in one object")
+        out[key] = value
+    return out
+
+
 def parse_json(text: str, source: str, what: str = "JSON file") -> Any:
     """``json.loads`` with every failure as a :class:`JSONFileError` naming ``source``."""
     try:
-        return json.loads(text, parse_constant=_no_constants)
+        return json.loads(text, parse_constant=_no_constants, object_pairs_hook=_unique_keys)
     except json.JSONDecodeError as e:
         raise JSONFileError(
             f"{source}: the {what} is not valid JSON: {e.msg} (line {e.lineno}, column {e.colno})"
