@@ -80,6 +80,13 @@ class TrialSeededSampler(optuna.samplers.BaseSampler):
         )
 
 
+def trial_seed(seed: int, trial: int) -> int:
+    """The training seed of trial ``trial`` of a search seeded ``seed``: from
+    ``SeedSequence([seed, salt, trial])``, so trials never share a fold's run (as ``seed + trial``
+    did: trial t + 1, fold i was trial t, fold i + 1)."""
+    return int(np.random.SeedSequence([seed, 0x5EA7C4, trial]).generate_state(1)[0])
+
+
 def suggest(trial: optuna.Trial, annotated: bool) -> dict[str, Any]:
     """One point of the search space (the thesis's ranges)."""
     depth = trial.suggest_int("depth", 1, 4)
@@ -263,7 +270,7 @@ def run_search(
     def objective(trial: optuna.Trial) -> float:
         params = suggest(trial, annotated)
         f, m, t = apply_params(
-            params, features, replace(train, seed=train.seed + trial.number), data
+            params, features, replace(train, seed=trial_seed(train.seed, trial.number)), data
         )
         trial.set_user_attr("params", params)
 

@@ -275,9 +275,18 @@ def fit(
         torch.set_num_threads(threads)
 
 
+def torch_seeds(seed: int) -> tuple[int, int]:
+    """(weight-init and dropout seed, batch-sampling seed) of one training seed: two
+    independent streams from ``SeedSequence(seed).spawn(2)``. Seeding both torch generators
+    with ``seed`` itself would make the sampler replay the initialiser's draws."""
+    init, sample = np.random.SeedSequence(seed).spawn(2)
+    return int(init.generate_state(1, np.uint64)[0]), int(sample.generate_state(1, np.uint64)[0])
+
+
 def _fit(train, test, mapping, config, progress) -> FitResult:
-    torch.manual_seed(config.seed)
-    generator = torch.Generator().manual_seed(config.seed)
+    init_seed, sample_seed = torch_seeds(config.seed)
+    torch.manual_seed(init_seed)
+    generator = torch.Generator().manual_seed(sample_seed)
     device = pick_device(config.device)
     net = ReactionMapping(mapping).to(device)
     # fused: one kernel for all parameters; the per-tensor loop dominated small-batch steps
@@ -402,8 +411,11 @@ def cross_validate(
     folds = list(folds) if folds is not None else participant_folds(episodes, holdout, config.seed)
     scores = {}
     epochs = []
+    # one independent stream per fold: 'seed + i' would give fold i of seed s the run of
+    # fold i - 1 of seed s + 1 (and a search's trial t + 1 the folds of trial t)
+    fold_seeds = fold_training_seeds(config.seed, len(folds))
     for i, fold in enumerate(folds):
-        fold_config = replace(config, seed=config.seed + i)
+        fold_config = replace(config, seed=fold_seeds[i])
         result, _, _ = _fit_parts(fold.train, fold.test, data, features, mapping, fold_config)
         val = gather([fold.validation], data, features, config.anchors)
         if len(val) == 0:
@@ -449,6 +461,15 @@ def run_seeds(seed: int, runs: int) -> list[int]:
         raise ValueError(f"runs must be >= 1, got {runs}")
     return [seed] + [
         int(np.random.SeedSequence([seed, i]).generate_state(1)[0]) for i in range(1, runs)
+    ]
+
+
+def fold_training_seeds(seed: int, folds: int) -> list[int]:
+    """Training seeds of the cross-validation folds of ``seed``: the children of a
+    ``SeedSequence`` of ``seed`` (salted apart from :func:`run_seeds`), so no two folds of any
+    two seeds share a run."""
+    return [
+        int(c.generate_state(1)[0]) for c in np.random.SeedSequence([seed, 0xF0D5]).spawn(folds)
     ]
 
 

@@ -110,3 +110,30 @@ def test_reset_with_an_integer_still_works_directly():
     episode = rollout(RobotaxiEnv(level), RandomAgent(), seed=5, max_steps=0)
     assert episode.states[0] == RobotaxiEnv(level).reset(seed=env_seed)
     assert (episode.info["env_seed"], episode.info["agent_seed"]) == (env_seed, agent_seed)
+
+
+def test_training_seeds_its_initialiser_and_its_batch_sampler_apart():
+    import torch
+
+    from reaction.training import torch_seeds
+
+    init, sample = torch_seeds(7)
+    assert init != sample and torch_seeds(7) == (init, sample)
+    # the sampler's permutation is not the one the initialiser's generator would draw
+    a = torch.randperm(100, generator=torch.Generator().manual_seed(init))
+    b = torch.randperm(100, generator=torch.Generator().manual_seed(sample))
+    assert not torch.equal(a, b)
+
+
+def test_no_two_folds_of_a_search_or_of_two_seeds_share_a_training_run():
+    from reaction.search import trial_seed
+    from reaction.training import fold_training_seeds, run_seeds
+
+    # a search: trial t of seed s trains fold i with fold_training_seeds(trial_seed(s, t))[i]
+    searched = [fold_training_seeds(trial_seed(s, t), 5) for s in range(3) for t in range(20)]
+    flat = [x for folds in searched for x in folds]
+    assert len(set(flat)) == len(flat) == 3 * 20 * 5
+    # cross-validation with neighbouring --seed values, and the final runs of those seeds
+    cv = [x for s in range(50) for x in fold_training_seeds(s, 17)]
+    runs = [x for s in range(50) for x in run_seeds(s, 4)[1:]]
+    assert len(set(cv)) == len(cv) and not set(cv) & set(runs)

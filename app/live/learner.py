@@ -23,8 +23,10 @@ frames it delivered, later events wait for the new source's offset.
 Acting: at every step the ranking to plan for is ``belief.choose_ranking`` (the MAP, ties
 broken uniformly at random and kept while still tied) or, with ``policy="thompson"``, a sample
 of the posterior; the first one comes from the prior, never from the truth. One
-``numpy.random.SeedSequence(seed)`` is spawned into independent streams for the tie-breaking,
-the Thompson draws and the reported MAP, so no stream's use changes another's draws.
+``numpy.random.SeedSequence([seed, AGENT_SALT])`` is spawned into independent streams for the
+tie-breaking, the Thompson draws and the reported MAP, so no stream's use changes another's
+draws. The salt keeps them apart from the game's, which a session seeds with the same ``seed``
+(``robotaxi.episode_seeds`` spawns ``SeedSequence(seed)`` itself).
 """
 
 from __future__ import annotations
@@ -78,6 +80,9 @@ NO_OFFSET = "no_offset"
 """Drop reason of an event scored at the end of the stream before any clock offset was known."""
 
 _LATENCY_KEEP = 100_000  # latency samples kept for the summary (a long session stays bounded)
+
+
+AGENT_SALT = 0xA6E27  # the agent's streams: never the game's children of the same seed
 
 
 @dataclass
@@ -137,7 +142,7 @@ class OnlineLearner:
         self._state_from_step = state_from_step
         self._clock, self._wall = clock, wall
 
-        tie_seq, thompson_seq, map_seq = np.random.SeedSequence(seed).spawn(3)
+        tie_seq, thompson_seq, map_seq = np.random.SeedSequence([seed, AGENT_SALT]).spawn(3)
         self._tie_rng = np.random.default_rng(tie_seq)
         self._thompson_rng = np.random.default_rng(thompson_seq)
         self._map_rng = np.random.default_rng(map_seq)
