@@ -117,6 +117,7 @@ def _simulate(args: argparse.Namespace) -> int:
     from app.errors import warn
     from app.stage1 import SimulationConfig, simulate_dataset
     from reaction.dataset import MIN_EPISODES_FOLDS, MIN_EPISODES_SPLIT
+    from reaction.timeline import REWARD_CLASSES
     from robotaxi.level import load_level
 
     # everything is checked before the first episode is simulated
@@ -130,7 +131,15 @@ def _simulate(args: argparse.Namespace) -> int:
         seed=args.seed,
         level=args.level,
     )
-    load_level(config.level)
+    level = load_level(config.level)
+    odd = {t.key: r for t, r in level.rewards.items() if float(r) not in REWARD_CLASSES}
+    if odd:  # every event's label is its reward class: no other reward can be simulated
+        where = config.level if Path(str(config.level)).is_file() else "--level"
+        raise CommandError(
+            where,
+            f"rewards {odd} are not reward classes {REWARD_CLASSES}: a simulated participant"
+            " reacts to those three",
+        )
     if args.episodes < MIN_EPISODES_SPLIT:
         warn(
             f"--episodes {args.episodes}: train needs at least {MIN_EPISODES_SPLIT} episodes per"

@@ -138,6 +138,8 @@ def open_video(spec: int | str | os.PathLike[str]) -> VideoInput:
         raise CaptureError(f"{path}: no such file")
     if path.is_dir():
         raise CaptureError(f"{path}: a folder, not a video file")
+    if not path.is_file():  # OpenCV would block on a FIFO for ever
+        raise CaptureError(f"{path}: not a regular file (a FIFO, socket or device)")
     with _quiet_opencv():
         capture = cv2.VideoCapture(str(path))
         ok, first = capture.read() if capture.isOpened() else (False, None)
