@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from app.errors import CommandError
-from app.outputs import atomic_output, check_output, sidecar, write_text
+from app.outputs import atomic_output, check_input, check_output, open_input, sidecar, write_text
 
 ZIP_MAGIC = b"PK\x03\x04"  # torch.save's format: a model file, not a JSON config
 
@@ -62,7 +62,7 @@ def feature_config(path: Path | None):
         return FeatureConfig()
     is_model = os.fspath(path) == "default"  # the packaged model's name (reaction.mapping)
     if not is_model:
-        with open(path, "rb") as f:
+        with open_input(path, "feature config") as f:  # a FIFO would block this read
             is_model = f.read(len(ZIP_MAGIC)) == ZIP_MAGIC
     if is_model:  # torch is imported only then: it costs a second and a half
         from reaction.mapping import load_model
@@ -84,7 +84,7 @@ def _frames(path: Path) -> Iterator:
     source = str(path)
     parser = None
     header = None
-    with open(path, "rb") as f:
+    with open_input(path, "OpenFace CSV") as f:
         for lineno, raw in enumerate(f, start=1):
             text = decode_line(raw[:-1] if raw.endswith(b"\n") else raw, source, lineno)
             if parser is None:
@@ -141,6 +141,10 @@ def _features(args: argparse.Namespace) -> int:
     from reaction.features import FAU_NAMES, StreamingExtractor, head_feature_names
     from reaction.schema import AU_R_COLUMNS
 
+    # inputs first: a FIFO or a device is refused before anything is checked or written
+    check_input(args.csv, "OpenFace CSV")
+    if args.config is not None and os.fspath(args.config) != "default":
+        check_input(args.config, "feature config")
     config_out = None
     if args.out is not None:
         inputs = [args.csv, args.config]

@@ -11,8 +11,11 @@ writes it beside the model (``MODEL.split.json``); ``search`` keeps its own in
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
+import reprlib
+import sqlite3
 import tempfile
 from dataclasses import replace
 from datetime import UTC, datetime
@@ -632,6 +635,8 @@ def _search(args: argparse.Namespace) -> int:
     resuming = same_study or (out / "search.db").is_file() or split_path.is_file()
     check_output_dir(out, [], inputs=[args.dataset, args.split], force=args.force or resuming)
     check_output(best_path, inputs=[args.dataset, args.split], force=args.force or same_study)
+    storage = args.storage or f"sqlite:///{(out / 'search.db').as_posix()}"
+    _check_storage(storage, args, explicit=args.storage is not None)
     if args.split is None and split_path.exists():
         split, source, write_split = _load_split(split_path), str(split_path), False
     elif args.split is not None:
@@ -648,8 +653,6 @@ def _search(args: argparse.Namespace) -> int:
         except SplitError as e:
             raise _training_error(args.dataset, e) from None
     holdout = split.holdout_for(episodes, source)
-    out.mkdir(parents=True, exist_ok=True)
-    storage = args.storage or f"sqlite:///{(out / 'search.db').as_posix()}"
     try:
         train = TrainConfig(max_epochs=args.max_epochs, seed=args.seed, device=args.device)
     except ValueError as e:
@@ -659,6 +662,8 @@ def _search(args: argparse.Namespace) -> int:
     def on_best(payload: dict[str, Any]) -> None:
         write_text(best_path, json.dumps(payload, indent=2) + "\n")
 
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
     try:
         study = run_search(
             data,
@@ -675,6 +680,12 @@ def _search(args: argparse.Namespace) -> int:
         )
     except TrainingError as e:
         raise _training_error(args.dataset, e) from None
+    finally:
+        # a storage that could not be opened (or a search stopped before its first trial)
+        # leaves no empty --out folder behind (rmdir fails on a folder with anything in it)
+        if created:
+            with contextlib.suppress(OSError):
+                out.rmdir()
     if write_split:
         write_text(split_path, split.to_json())
     try:
@@ -692,51 +703,174 @@ def _search(args: argparse.Namespace) -> int:
     return 0
 
 
-def _trained_episodes(meta: dict[str, Any]) -> dict[str, set[str]]:
-    """participant -> the episodes the model's final training read (trained or early-stopped)."""
+def _record_error(what: str, source: Any = None) -> ValueError:
+    """A model whose recorded split cannot be read: scoring it would risk the episodes it
+    trained on, so it is refused. The error names ``source`` (the model file) when known; else
+    it is the error ``evaluate`` reports under the model file's name."""
+    from app.evaluation import BaselineSplitError
+    from reaction.split import SplitError
+
+    what = f"the model's recorded split cannot be read: {what}"
+    return SplitError(f"{source}: {what}") if source is not None else BaselineSplitError(what)
+
+
+def _shown(value: Any) -> str:
+    return f"{type(value).__name__} {reprlib.repr(value)}"
+
+
+def _split_record(meta: dict[str, Any], source: Any = None) -> dict[str, Any]:
+    """The model's ``split`` record ({} when it records none)."""
+    parts = meta.get("split")
+    if parts is None:
+        return {}
+    if not isinstance(parts, dict):
+        raise _record_error(f"'split' is {_shown(parts)}, not an object", source)
+    return parts
+
+
+def _dataset_record(meta: dict[str, Any], source: Any = None) -> dict[str, Any]:
+    """The model's ``dataset`` record ({} when it records none), its fingerprints checked."""
+    ds = meta.get("dataset")
+    if ds is None:
+        return {}
+    if not isinstance(ds, dict):
+        raise _record_error(f"'dataset' is {_shown(ds)}, not an object", source)
+    fp = ds.get("fingerprint")
+    if fp is not None and not isinstance(fp, str):
+        raise _record_error(f"'dataset'.'fingerprint' is {_shown(fp)}, not a string", source)
+    prints = ds.get("participant_fingerprints")
+    if prints is not None and not (
+        isinstance(prints, dict)
+        and all(isinstance(k, str) and isinstance(v, str) for k, v in prints.items())
+    ):
+        raise _record_error(
+            f"'dataset'.'participant_fingerprints' is {_shown(prints)}, not a map of"
+            " participant ids to fingerprints",
+            source,
+        )
+    return ds
+
+
+SQLITE_MAGIC = b"SQLite format 3\x00"
+OPTUNA_TABLES = {"studies", "version_info"}  # an Optuna storage has these
+
+
+def sqlite_file(url: str) -> Path | None:
+    """The database file of a SQLite URL (SQLAlchemy's ``sqlite:///relative`` or
+    ``sqlite:////absolute``); None for another database or an in-memory one."""
+    scheme, sep, rest = url.partition("://")
+    if not sep or scheme.split("+")[0].lower() != "sqlite" or not rest.startswith("/"):
+        return None
+    name = rest[1:].split("?")[0]
+    return None if name in ("", ":memory:") else Path(name)
+
+
+def _check_storage(storage: str, args: argparse.Namespace, explicit: bool) -> None:
+    """A SQLite storage is an output like any other (it is written): not an input, nor inside
+    one, not a link, FIFO or device, not a file of the search folder. An existing one is
+    resumed, so it may exist - when it is a search storage (Optuna's), or an empty file."""
+    path = sqlite_file(storage)
+    if path is None:  # a server's database (postgresql://...): nothing on this disk to check
+        return
+    what = "search storage"
+    check_output(path, inputs=[args.dataset, args.split], force=True, what=what)
+    out = args.out
+    for other in (out / "best_params.json", out / "split.json"):
+        if path.resolve() == other.resolve():
+            raise CommandError(path, f"the {what} would be overwritten by {other}; choose another")
+    if explicit and not path.parent.is_dir():  # SQLite creates the file, never its folder
+        raise CommandError(
+            path, f"cannot open the study storage: folder {path.parent} does not exist"
+        )
+    if not path.exists() or path.stat().st_size == 0:
+        return
+    with open(path, "rb") as f:  # a regular file (checked above): reading cannot block
+        magic = f.read(len(SQLITE_MAGIC))
+    if magic != SQLITE_MAGIC:
+        raise CommandError(path, f"the {what} exists and is not a SQLite database; not touching it")
+    try:
+        con = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
+        try:
+            tables = {
+                r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")
+            }
+        finally:
+            con.close()
+    except sqlite3.Error as e:
+        raise CommandError(path, f"the {what} cannot be read ({e})") from None
+    if tables and not tables >= OPTUNA_TABLES:
+        raise CommandError(
+            path,
+            f"the {what} is another program's SQLite database, not a search's; not touching it",
+        )
+
+
+def _trained_episodes(meta: dict[str, Any], source: Any = None) -> dict[str, set[str]]:
+    """participant -> the episodes the model's final training read (trained or early-stopped).
+    A malformed record is an error: skipping a row would let its episode be scored."""
     out: dict[str, set[str]] = {}
-    parts = meta.get("split", {}) if isinstance(meta.get("split"), dict) else {}
+    parts = _split_record(meta, source)
     for key in ("train", "test"):
-        for row in parts.get(key, []) or []:
-            if isinstance(row, list | tuple) and len(row) >= 2:
-                out.setdefault(str(row[0]), set()).add(str(row[1]))
+        rows = parts.get(key)
+        if rows is None:
+            continue
+        if not isinstance(rows, list | tuple):
+            raise _record_error(f"'split'.'{key}' is {_shown(rows)}, not a list of parts", source)
+        for row in rows:
+            if not (
+                isinstance(row, list | tuple)
+                and len(row) >= 2
+                and isinstance(row[0], str)
+                and isinstance(row[1], str)
+            ):
+                raise _record_error(
+                    f"'split'.'{key}' holds {_shown(row)}, not [participant, episode, half]",
+                    source,
+                )
+            out.setdefault(row[0], set()).add(row[1])
     return out
 
 
-def model_split(meta: dict[str, Any]):
+def model_split(meta: dict[str, Any], source: Any = None):
     """The split a model was trained with (its ``split_file``, or for models made before split
-    files existed, its recorded holdout and seed); None when it records none."""
+    files existed, its recorded holdout and seed); None when it records none. A record that
+    is there but cannot be read is an error (see :func:`_record_error`), never None."""
     from reaction.split import Split, SplitError
 
-    if isinstance(meta.get("split_file"), dict):
+    if meta.get("split_file") is not None:
         try:
-            return Split.from_dict(meta["split_file"], "the model's split")
-        except SplitError:
-            return None
-    holdout = meta.get("split", {}).get("holdout") if isinstance(meta.get("split"), dict) else None
-    if isinstance(holdout, dict) and all(isinstance(v, str) for v in holdout.values()):
-        seed = meta.get("split_seed", 0)
-        seed = seed if isinstance(seed, int) and not isinstance(seed, bool) and seed >= 0 else 0
-        fp = (
-            meta.get("dataset", {}).get("fingerprint")
-            if isinstance(meta.get("dataset"), dict)
-            else None
+            return Split.from_dict(meta["split_file"], "'split_file'")
+        except SplitError as e:
+            raise _record_error(str(e), source) from None
+    holdout = _split_record(meta, source).get("holdout")
+    if holdout is None:
+        return None
+    if not (
+        isinstance(holdout, dict)
+        and all(isinstance(k, str) and isinstance(v, str) for k, v in holdout.items())
+    ):
+        raise _record_error(
+            f"'split'.'holdout' is {_shown(holdout)}, not a map of participant ids to episodes",
+            source,
         )
-        return Split(
-            seed, {str(k): v for k, v in holdout.items()}, fp if isinstance(fp, str) else None
-        )
-    return None
+    seed = meta.get("split_seed")
+    seed = 0 if seed is None else seed  # the seed of the first models' splits
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise _record_error(f"'split_seed' is {_shown(seed)}, not a non-negative integer", source)
+    return Split(seed, dict(holdout), _dataset_record(meta, source).get("fingerprint"))
 
 
-def _same_participants(meta: dict[str, Any], dataset: Any, participants: Any) -> set[str]:
+def _same_participants(
+    meta: dict[str, Any], dataset: Any, participants: Any, source: Any = None
+) -> set[str]:
     """The participants of ``dataset`` whose data is the model's own training data: the same
     participant fingerprint, or (for models that record only one) the same dataset's."""
     from reaction.split import dataset_fingerprints
 
+    ds = _dataset_record(meta, source)
     fingerprint, prints = dataset_fingerprints(dataset)
-    ds = meta.get("dataset") if isinstance(meta.get("dataset"), dict) else {}
     trained_prints = ds.get("participant_fingerprints")
-    if isinstance(trained_prints, dict):
+    if trained_prints is not None:
         return {p for p in participants if p in prints and trained_prints.get(p) == prints[p]}
     if ds.get("fingerprint") == fingerprint:
         return set(participants)
@@ -747,9 +881,11 @@ def trained_episodes(model: Any, dataset: Any) -> set[tuple[str, str]]:
     """(participant, episode) of ``dataset`` that the model trained or early-stopped on:
     scoring them would flatter it."""
     meta = model.metadata if isinstance(model.metadata, dict) else {}
+    source = getattr(model, "source", None)  # the model file, to name it in an error
     pids = [p.id for p in dataset.participants]
-    same = _same_participants(meta, dataset, pids)
-    return {(p, e) for p, eps in _trained_episodes(meta).items() if p in same for e in eps}
+    same = _same_participants(meta, dataset, pids, source)
+    trained = _trained_episodes(meta, source)
+    return {(p, e) for p, eps in trained.items() if p in same for e in eps}
 
 
 def evaluation_holdout(model, dataset, data, split=None) -> tuple[dict[str, str], str]:

@@ -25,6 +25,7 @@ import os
 import stat
 from collections.abc import Iterable, Iterator
 from pathlib import Path
+from typing import BinaryIO
 
 from app.errors import CommandError
 
@@ -175,3 +176,28 @@ def write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
 def write_text(path: str | os.PathLike[str], text: str) -> None:
     """Write UTF-8 ``text`` to ``path`` atomically (see :func:`atomic_output`)."""
     write_bytes(path, text.encode("utf-8"))
+
+
+def open_input(path: str | os.PathLike[str], what: str = "input") -> BinaryIO:
+    """Open an input file for reading in binary; raises :class:`CommandError` naming it when it
+    is a folder, a FIFO, a socket or a device. It is opened non-blocking and checked by what
+    was opened, not by its name, so a FIFO with no writer cannot hang the command. A missing or
+    unreadable file raises the OSError, which names it."""
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    try:
+        mode = os.fstat(fd).st_mode
+        if stat.S_ISDIR(mode):
+            raise CommandError(path, f"the {what} is a folder, not a file")
+        if not stat.S_ISREG(mode):
+            raise CommandError(path, f"the {what} is not a regular file (a FIFO, socket or device)")
+        os.set_blocking(fd, True)
+        return os.fdopen(fd, "rb")
+    except BaseException:
+        os.close(fd)
+        raise
+
+
+def check_input(path: str | os.PathLike[str], what: str = "input") -> Path:
+    """Check up front that ``path`` is a regular, readable file (see :func:`open_input`)."""
+    open_input(path, what).close()
+    return Path(path)
