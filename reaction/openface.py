@@ -77,7 +77,8 @@ class OpenFaceError(ValueError):
 
     def __init__(self, source: str, line: int, detail: str, column: str | None = None) -> None:
         self.source, self.line, self.detail, self.column = source, line, detail, column
-        where = f"{source}, line {line}" + (f", column {column}" if column else "")
+        where = source if line < 1 else f"{source}, line {line}"  # line 0: the file itself
+        where += f", column {column}" if column else ""
         super().__init__(f"{where}: {detail}")
 
     def __reduce__(self):  # keep it picklable (multiprocessing) despite the custom __init__
@@ -346,7 +347,11 @@ def read_openface(path: str | os.PathLike[str]) -> FrameStream:
     empty fields in tracked frames become NaN too. Raises OpenFaceError for malformed files.
     """
     source = str(path)
-    raw = Path(path).read_bytes()
+    p = Path(path)
+    if p.exists() and not p.is_file():  # a FIFO would block the read for ever
+        what = "a folder" if p.is_dir() else "not a regular file (a FIFO, socket or device)"
+        raise OpenFaceError(source, 0, f"{what}, not an OpenFace CSV")
+    raw = p.read_bytes()
     if not raw.strip():
         raise OpenFaceError(source, 1, "empty file (not an OpenFace 2.x FeatureExtraction file?)")
     try:

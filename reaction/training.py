@@ -188,7 +188,7 @@ def participant_folds(
     for target in sorted(episodes):
         rest = [e for e in episodes[target] if e != holdout[target]]
         if len(rest) < 2:
-            raise ValueError(
+            raise TrainingError(
                 f"participant {target}: folds need 3 episodes (holdout, validation,"
                 f" test half), found {len(episodes[target])}"
             )

@@ -178,6 +178,7 @@ def test_search_stores_trials_and_its_best_parameters_train(tiny_dataset, tmp_pa
     # repeating a trial: parameters derive from the trial number, not a per-process stream
     code, text, _ = _search(cli, tiny_dataset, out, 1)
     assert code == 0 and "3 trials" in text
+    best = json.loads((out / "best_params.json").read_text())  # the third trial may be best
     study = optuna.load_study(study_name="empathic", storage=f"sqlite:///{out / 'search.db'}")
     params = [json.dumps(t.params, sort_keys=True) for t in study.trials]
     assert len(set(params)) == len(params) == 3
