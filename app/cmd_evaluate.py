@@ -9,10 +9,10 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from app.argtypes import POSITIVE_INT, SEED, float_in
+from app.argtypes import SEED, float_in, int_in
 from app.cmd_train import evaluation_holdout, load_dataset, train_model
 from app.errors import CommandError
-from app.outputs import check_output_dir, write_text
+from app.outputs import check_output_dir, write_bytes, write_text
 
 EVALUATE_FILES = (
     "report.json",
@@ -23,6 +23,12 @@ EVALUATE_FILES = (
 )
 PRIORS_FILES = ("priors.json", "prior_recovery.png")
 MODEL_HELP = "a model file, or 'default' for the packaged mapping"
+# The thesis repeats 100 times; 100x that takes seconds and a few MB; 10^9 asked for 128 GB.
+MAX_REPETITIONS = 10_000
+# The thesis's soft truth uses lambda = 3; at 100 the soft truth already puts all but 1e-28 of
+# its mass on the truth, and beyond ~1100 the other rankings' weights underflow to 0. A
+# negative lambda would make the worst ranking the "truth".
+LAMBDA_RANGE = (0.0, 100.0)
 
 
 def register(commands: argparse._SubParsersAction) -> None:
@@ -71,13 +77,20 @@ def register(commands: argparse._SubParsersAction) -> None:
                     " KL(soft truth || belief) after n events, averaged over repetitions.",
     )  # fmt: skip
     _inputs_and_outputs(pri, "_priors")
-    pri.add_argument("--repetitions", type=POSITIVE_INT, default=100, help="(default 100)")
+    pri.add_argument(
+        "--repetitions",
+        type=int_in(1, MAX_REPETITIONS),
+        default=100,
+        help="random event orders per prior (default 100, the thesis's;"
+        f" at most {MAX_REPETITIONS})",
+    )
     pri.add_argument(
         "--lambda",
         dest="lam",
-        type=float_in(),
+        type=float_in(*LAMBDA_RANGE),
         default=3.0,
-        help="sharpness of the soft true belief exp(lambda * tau)/Z (default 3)",
+        help="sharpness of the soft true belief exp(lambda * tau)/Z (default 3, the thesis's;"
+        f" {LAMBDA_RANGE[0]:g} to {LAMBDA_RANGE[1]:g})",
     )
     pri.add_argument("--seed", type=SEED, default=0)
     pri.set_defaults(run=_priors)
@@ -105,7 +118,9 @@ def _inputs_and_outputs(p: argparse.ArgumentParser, out_suffix: str) -> None:
 
 
 def _load(args: argparse.Namespace, files: tuple[str, ...], suffix: str):
-    """Check the output folder, then load the model, the dataset and its holdout."""
+    """Check the output folder, then load the model (and check what the command reads from
+    its metadata), the dataset and its holdout."""
+    from app.plots import history_problem
     from reaction.mapping import default_model_path, is_default_name, load_model
 
     default = is_default_name(args.model)
@@ -119,6 +134,12 @@ def _load(args: argparse.Namespace, files: tuple[str, ...], suffix: str):
     inputs = [model_file, args.dataset, args.split]
     check_output_dir(out, files, inputs=inputs, force=args.force)
     model = load_model(args.model)
+    history = model.metadata.get("history")
+    if "loss_profile.png" in files and history:
+        # MappingModel.load checked the types; the plot needs every loss of every epoch
+        bad = history_problem(history)
+        if bad:
+            raise CommandError(args.model, f"{bad}: cannot draw its loss profile")
     dataset, data = load_dataset(args.dataset, model.features)
     holdout, which = evaluation_holdout(model, dataset, data, args.split)
     return out, model, dataset, data, holdout, which
@@ -154,8 +175,9 @@ def _evaluate(args: argparse.Namespace) -> int:
 
     with _evaluation_errors(args.model, args.dataset):
         out, model, dataset, data, holdout, which = _load(args, EVALUATE_FILES, "_evaluation")
-        # the logistic's parts are checked before any work
+        # the logistic's parts and the ablations' settings are checked before any work
         parts = logistic_parts(model.metadata, data, holdout) if args.baselines else None
+        plan = _ablation_plan(args, model, holdout) if args.ablations else None
         preds = holdout_predictions(model, data, holdout)
         report = evaluate_predictions(preds, holdout, seed=args.seed)
     report.update(
@@ -180,31 +202,38 @@ def _evaluate(args: argparse.Namespace) -> int:
     if args.ablations:
         report["ablations"] = {}
         with _evaluation_errors(args.model, args.dataset):
-            curves.update(_ablations(args, model, holdout, report["ablations"]))
+            curves.update(_ablations(args, plan, holdout, report["ablations"]))
     taus = {p: r["tau"] for p, r in scored.items()}
     rand = {p: r["random_tau"] for p, r in scored.items()}
     s, b = report["summary"], report["random_baseline"]
     floor = f"; at least {s['smallest_p']:.2g} with n = {s['n_nonzero']}" if p_note(s) else ""
-    plots.sorted_tau_chart(
-        taus,
-        out / "tau_per_participant.png",
-        baseline=rand,
-        baseline_label=f"random ranking (mean of {report['random_draws']} draws)",
-        title=f"holdout tau per participant (mean {s['mean_tau']:.3f},"
-        f" Wilcoxon p = {s['wilcoxon_p']:.2g}{floor})",
-        excluded=list(report["excluded"]),
-    )
-    plots.tau_vs_events(curves, out / "tau_vs_events.png", report["random_expected_tau"])
+    # every figure is rendered before the first file is written: a failure leaves no part
+    # of a report (nor a new report beside an old run's plots)
+    figures = {
+        "tau_per_participant.png": plots.sorted_tau_chart_figure(
+            taus,
+            baseline=rand,
+            baseline_label=f"random ranking (mean of {report['random_draws']} draws)",
+            title=f"holdout tau per participant (mean {s['mean_tau']:.3f},"
+            f" Wilcoxon p = {s['wilcoxon_p']:.2g}{floor})",
+            excluded=list(report["excluded"]),
+        ),
+        "tau_vs_events.png": plots.tau_vs_events_figure(curves, report["random_expected_tau"]),
+    }
     if model.metadata.get("history"):
-        plots.loss_profile(
-            model.metadata["history"], out / "loss_profile.png", model.metadata.get("best_epoch", 0)
+        figures["loss_profile.png"] = plots.loss_profile_figure(
+            model.metadata["history"], model.metadata.get("best_epoch", 0)
         )
-    plots.reliability(report["calibration"], out / "reliability.png")
+    figures["reliability.png"] = plots.reliability_figure(report["calibration"])
+    pngs = {name: plots.png_bytes(fig) for name, fig in figures.items()}
     report["verdict"] = (
         f"mean holdout tau {s['mean_tau']:.3f} over {s['n']} participants, {verdict(s)};"
         f" random ranking: mean tau {b['mean_tau']:.3f} (p = {b['wilcoxon_p']:.3g})"
     )
-    write_text(out / "report.json", json.dumps(report, indent=2) + "\n")
+    text = _report_json(report, args.model)
+    for name, data in pngs.items():
+        write_bytes(out / name, data)
+    write_text(out / "report.json", text)
 
     print(f"{args.model} on {args.dataset} ({which}); trained on {report['trained_on']}")
     print(f"  {'participant':<12} {'events':>6} {'tau':>7} {'random':>7}  MAP ranking")
@@ -271,6 +300,16 @@ def _baselines(args, model, dataset, data, holdout, preds, scored, parts) -> dic
     return out
 
 
+def _report_json(report: dict[str, Any], model: Path) -> str:
+    """The report as strict JSON: a NaN or infinity in it is a bug upstream, never written."""
+    try:
+        return json.dumps(report, indent=2, allow_nan=False) + "\n"
+    except ValueError:
+        raise CommandError(
+            model, "the report would hold NaN or infinite numbers; nothing was written"
+        ) from None
+
+
 def _print_calibration(c: dict[str, Any]) -> None:
     from app.evaluation import per_event_text
 
@@ -321,22 +360,33 @@ def _print_baselines(b: dict[str, Any], draws: int) -> None:
         )
 
 
-def _ablations(
-    args: argparse.Namespace, model, holdout: dict[str, str], into: dict[str, Any]
-) -> dict[str, list]:
-    """Retrain without the auxiliary task, on FAU only and on head motion only; their
-    summaries go into ``into``, their tau curves are returned."""
+ABLATION_KEYS = ("max_epochs", "patience", "epoch_windows", "anchors", "seed", "device")
+
+
+def _ablation_plan(args: argparse.Namespace, model, holdout: dict[str, str]) -> dict[str, Any]:
+    """What the ablations retrain with, read from the model's training record and checked
+    before any work: its settings and hyper-parameters (errors name the model file) and its
+    split, which must be the one evaluated here."""
     from app.cmd_train import model_split
-    from app.evaluation import evaluate_holdout
-    from app.plots import early_stopping_ce
+    from reaction.search import check_params
+    from reaction.training import TrainConfig
 
     meta = model.metadata
-    keys = ("max_epochs", "patience", "epoch_windows", "anchors", "seed", "device")
     config = meta.get("train_config")
-    if not isinstance(config, dict) or not all(k in config for k in keys):
+    if not isinstance(config, dict) or not all(k in config for k in ABLATION_KEYS):
         raise CommandError(
             args.model, "no training record: ablations retrain a model made by 'empathic train'"
         )
+    overrides = {k: config[k] for k in ABLATION_KEYS}
+    params = meta.get("params", {})
+    try:
+        TrainConfig(**overrides)
+    except (TypeError, ValueError) as e:
+        raise CommandError(args.model, f"its recorded 'train_config' cannot be used: {e}") from None
+    try:
+        params = check_params(params)
+    except ValueError as e:
+        raise CommandError(args.model, f"its recorded 'params' cannot be used: {e}") from None
     split = model_split(meta)
     if split is None or any(split.holdout.get(p) != e for p, e in holdout.items()):
         raise CommandError(
@@ -344,6 +394,18 @@ def _ablations(
             "ablations retrain on the model's own training dataset and split: evaluate it on"
             " that dataset",
         )
+    return {"model": args.model, "overrides": overrides, "params": params, "split": split}
+
+
+def _ablations(
+    args: argparse.Namespace, plan: dict[str, Any], holdout: dict[str, str], into: dict[str, Any]
+) -> dict[str, list]:
+    """Retrain without the auxiliary task, on FAU only and on head motion only (with the
+    settings of :func:`_ablation_plan`); their summaries go into ``into``, their tau curves
+    are returned."""
+    from app.evaluation import evaluate_holdout
+    from app.plots import early_stopping_ce
+
     variants = {
         "no aux": {"no_aux": True},
         "FAU only": {"embed_head": 0},
@@ -351,13 +413,21 @@ def _ablations(
     }
     curves = {}
     for name, change in variants.items():
-        base = meta.get("params") if isinstance(meta.get("params"), dict) else {}
-        params = {**base, **{k: v for k, v in change.items() if k != "no_aux"}}
-        overrides = {k: config[k] for k in keys}
+        params = {**plan["params"], **{k: v for k, v in change.items() if k != "no_aux"}}
         print(f"ablation: {name}")
-        variant, vdata = train_model(
-            args.dataset, params, overrides, no_aux=change.get("no_aux", False), split=split
-        )
+        try:
+            variant, vdata = train_model(
+                args.dataset,
+                params,
+                dict(plan["overrides"]),
+                no_aux=change.get("no_aux", False),
+                split=plan["split"],
+            )
+        except CommandError as e:
+            if e.where not in ("options", "hyper-parameters"):
+                raise
+            # those are the model's recorded settings, not options of this command
+            raise CommandError(plan["model"], f"its recorded training settings: {e.what}") from None
         r = evaluate_holdout(variant, vdata, holdout, seed=args.seed)
         into[name] = {
             "summary": r["model"],
@@ -382,8 +452,10 @@ def _priors(args: argparse.Namespace) -> int:
             model, data, holdout, repetitions=args.repetitions, seed=args.seed, lam=args.lam
         )
     result.update(model=str(args.model), dataset=str(args.dataset), evaluated_on=which)
-    plots.prior_curves(result, out / "prior_recovery.png")
-    write_text(out / "priors.json", json.dumps(result, indent=2) + "\n")
+    png = plots.png_bytes(plots.prior_curves_figure(result))
+    text = _report_json(result, args.model)
+    write_bytes(out / "prior_recovery.png", png)
+    write_text(out / "priors.json", text)
     ns = result["n_events"]
     print(
         f"prior recovery over {result['pool_events']} holdout events,"

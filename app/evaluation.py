@@ -59,7 +59,7 @@ from reaction.calibration import (
     negative_log_likelihood,
     reliability_bins,
 )
-from reaction.dataset import Dataset
+from reaction.dataset import Dataset, reaction_params_problem
 from reaction.events import DROP_REASONS, Anchors, EventScorer
 from reaction.mapping import MappingModel
 from reaction.schema import GESTURES
@@ -570,8 +570,10 @@ def fit_logistic(
 ) -> PooledLogistic:
     """The pooled logistic regression on the windows of ``train_parts`` (the model's feature
     config and anchor rule), its C chosen on ``select_parts``' windows."""
-    train_config = model.metadata.get("train_config") if isinstance(model.metadata, dict) else {}
-    anchors = (train_config or {}).get("anchors", "step")
+    meta = model.metadata if isinstance(model.metadata, dict) else {}
+    train_config = meta.get("train_config")
+    # MappingModel.load has type-checked it; a model built in memory may hold anything
+    anchors = train_config.get("anchors", "step") if isinstance(train_config, dict) else "step"
     anchors = anchors if anchors in ("step", "onset") else "step"
     if not train_parts:
         raise EvaluationError("the logistic baseline has no training episode")
@@ -609,8 +611,11 @@ def ideal_observer_predictions(
         meta = dataset.participant(pid).meta
         params = meta.get("reaction_params") if isinstance(meta, dict) else None
         names = list(dataset.participant(pid).episodes)
-        if not isinstance(params, dict) or not isinstance(params.get("seed"), int):
+        if not isinstance(params, dict):
             return None, f"participant {pid} does not record its simulation parameters"
+        bad = reaction_params_problem(meta)
+        if bad:
+            return None, f"participant {pid}: {bad}"
         if episode.annotations is None:
             return None, f"{pid}/{holdout[pid]} has no gesture annotations to check against"
         person, reactions = latent_event_reactions(

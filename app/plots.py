@@ -1,7 +1,10 @@
 """PNG figures of evaluation results (matplotlib, no display needed).
 
 Every figure is written atomically (``app.outputs.write_bytes``): a failed plot leaves the old
-file and no temporary behind. The caller checks the paths before its work starts.
+file and no temporary behind. The caller checks the paths before its work starts. Each
+``*_figure`` function builds the figure without writing it, and :func:`png_bytes` renders it:
+a command that writes several files renders them all before it writes the first, so a
+failure never leaves part of a report.
 """
 
 from __future__ import annotations
@@ -24,12 +27,19 @@ CHANCE_CE = math.log(3)
 """The cross-entropy of a uniform guess over the 3 reward classes."""
 
 
+def png_bytes(fig) -> bytes:
+    """The PNG of a figure; the figure is closed."""
+    try:
+        fig.tight_layout()
+        buffer = io.BytesIO()
+        fig.savefig(buffer, format="png", dpi=110)
+    finally:
+        plt.close(fig)
+    return buffer.getvalue()
+
+
 def _save(fig, path: Path) -> Path:
-    fig.tight_layout()
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=110)
-    plt.close(fig)
-    write_bytes(path, buffer.getvalue())
+    write_bytes(path, png_bytes(fig))
     return path
 
 
@@ -43,6 +53,17 @@ def sorted_tau_chart(
 ) -> Path:
     """The thesis's figure: per-participant tau of the MAP ranking, sorted. ``excluded``
     participants (no usable event) are named below the axis, not drawn as a tau of 0."""
+    return _save(sorted_tau_chart_figure(taus, title, baseline, excluded, baseline_label), path)
+
+
+def sorted_tau_chart_figure(
+    taus: Mapping[str, float],
+    title: str = "",
+    baseline: Mapping[str, float] | None = None,
+    excluded: Sequence[str] = (),
+    baseline_label: str = "random ranking",
+):
+    """The figure of :func:`sorted_tau_chart` (a matplotlib Figure; the caller closes it)."""
     order = sorted(taus, key=lambda k: -taus[k])
     values = [taus[k] for k in order]
     fig, ax = plt.subplots(figsize=(max(6, 0.45 * len(order) + 2), 4))
@@ -70,7 +91,7 @@ def sorted_tau_chart(
     if excluded:
         names = ", ".join(excluded)
         ax.set_xlabel(f"left out (no usable event): {names}", fontsize=8, color="#c62828")
-    return _save(fig, path)
+    return fig
 
 
 def early_stopping_ce(entry: Mapping[str, float]) -> float:
@@ -80,6 +101,28 @@ def early_stopping_ce(entry: Mapping[str, float]) -> float:
         if key in entry:
             return float(entry[key])
     raise KeyError("early_stopping_ce")
+
+
+def _number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def history_problem(history: Any) -> str | None:
+    """Why a model's training history cannot be drawn by :func:`loss_profile` (None if it
+    can): a list of objects, each with a number for 'epoch', 'train_loss' and the
+    early-stopping cross-entropy ('early_stopping_ce' or 'test_ce')."""
+    if not isinstance(history, list):
+        return "its training 'history' is not a list of epochs"
+    for i, h in enumerate(history):
+        if not isinstance(h, Mapping):
+            return f"its training 'history'[{i}] is not an object: {h!r}"
+        ce = h.get("early_stopping_ce", h.get("test_ce"))
+        for key, value in (("epoch", h.get("epoch")), ("train_loss", h.get("train_loss"))):
+            if not _number(value):
+                return f"its training 'history'[{i}] has no number {key!r} ({value!r})"
+        if not _number(ce):
+            return f"its training 'history'[{i}] has no number 'test_ce' ({ce!r})"
+    return None
 
 
 def loss_profile(
@@ -92,7 +135,11 @@ def loss_profile(
 def loss_profile_figure(
     history: Sequence[Mapping[str, float]], best_epoch: int = 0, title: str = ""
 ):
-    """The figure of :func:`loss_profile` (a matplotlib Figure; the caller closes it)."""
+    """The figure of :func:`loss_profile` (a matplotlib Figure; the caller closes it).
+    ValueError when :func:`history_problem` finds one."""
+    bad = history_problem(history)
+    if bad:
+        raise ValueError(bad)
     epochs = [h["epoch"] for h in history]
     fig, ax = plt.subplots(figsize=(6.5, 4))
     ax.plot(epochs, [h["train_loss"] for h in history], label="training loss (3-part objective)")
@@ -183,6 +230,12 @@ def tau_vs_events_figure(
 
 
 def prior_curves(result: Mapping[str, Any], path: Path) -> Path:
+    """Tau and KL after n events from each prior (:func:`app.evaluation.prior_experiment`)."""
+    return _save(prior_curves_figure(result), path)
+
+
+def prior_curves_figure(result: Mapping[str, Any]):
+    """The figure of :func:`prior_curves` (a matplotlib Figure; the caller closes it)."""
     ns = result["n_events"]
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
     for name, c in result["priors"].items():
@@ -198,7 +251,7 @@ def prior_curves(result: Mapping[str, Any], path: Path) -> Path:
         ax.set_xlim(left=0)
     a.legend(fontsize=7)
     fig.suptitle(f"recovering the ranking from 7 priors ({result['repetitions']} repetitions)")
-    return _save(fig, path)
+    return fig
 
 
 def reliability(calibration: Mapping[str, Any], path: Path) -> Path:

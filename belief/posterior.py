@@ -167,17 +167,25 @@ def soft_truth(lam: float, truth: Hypothesis = TRUE_HYPOTHESIS) -> np.ndarray:
     lam = float(lam)
     if not math.isfinite(lam):
         raise ValueError(f"lam must be finite; got {lam!r}")
-    return np.exp(normalise_log(lam * taus(truth)))
+    with np.errstate(over="ignore"):  # |lam| near the float limit: the others' weights are 0
+        return np.exp(normalise_log(lam * taus(truth)))
 
 
 def kl_divergence(t: np.ndarray, log_b: np.ndarray) -> np.ndarray:
     """KL(t || b) = sum_m t(m) (log t(m) - log b(m)) along the last axis (inf where b = 0 < t).
 
-    ``t`` must be strictly positive (the soft truth is); clipped at 0 against rounding.
+    A hypothesis with t(m) = 0 adds nothing (0 log 0 = 0): a sharp soft truth (large lambda)
+    underflows to exact zeros, which must not turn the sum into NaN. Clipped at 0 against
+    rounding.
     """
-    with np.errstate(invalid="ignore"):
-        kl = np.sum(t * (np.log(t) - log_b), axis=-1)
-    return np.maximum(kl, 0.0)
+    t = np.asarray(t, dtype=float)
+    log_b = np.asarray(log_b, dtype=float)
+    t, log_b = np.broadcast_arrays(t, log_b)
+    terms = np.zeros(t.shape)
+    mass = t > 0
+    with np.errstate(divide="ignore"):
+        terms[mass] = t[mass] * (np.log(t[mass]) - log_b[mass])
+    return np.maximum(np.sum(terms, axis=-1), 0.0)
 
 
 class Belief:

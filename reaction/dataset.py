@@ -66,6 +66,24 @@ def name_problem(name: Any, what: str) -> str | None:
     return None
 
 
+def reaction_params_problem(meta: Any) -> str | None:
+    """Why a participant file's ``reaction_params`` (a simulated participant's drawn
+    parameters) cannot be used to redraw its reactions (None if it can, or if it has none).
+    Only the seed is read back (the rest is compared with what the seed redraws), and numpy
+    seeds with a non-negative integer only."""
+    if not isinstance(meta, dict) or "reaction_params" not in meta:
+        return None
+    params = meta["reaction_params"]
+    if params is None:
+        return None
+    if not isinstance(params, dict):
+        return f"'reaction_params' must be an object, got {type(params).__name__}"
+    seed = params.get("seed")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        return f"'reaction_params'.'seed' must be an integer >= 0, got {seed!r}"
+    return None
+
+
 def _file_problem(path: Path) -> str | None:
     if path.is_file():
         return None
@@ -547,6 +565,11 @@ def check_dataset(
                 f"{where}: {n} episodes; cross-validation (search, train --cv) needs"
                 f" {MIN_EPISODES_FOLDS} per participant"
             )
+    for p in layout.participants:
+        # not a layout problem (training never reads it): only the ideal observer does
+        bad = reaction_params_problem(p.meta)
+        if bad:
+            problems.append(f"{root / p.id / 'participant.json'}: {bad}")
     summaries = []
     episodes = [ref for p in layout.participants for ref in _refs(root, p)]
     for ref in progress(episodes) if progress else episodes:

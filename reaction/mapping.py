@@ -49,6 +49,12 @@ MAX_PARAMETERS = 10_000_000
 # inflates beyond this is refused from its central directory, before torch reads it.
 MAX_MODEL_BYTES = 128 * 1024 * 1024
 DEFAULT_MODEL_NAME = "default"  # names the packaged model wherever a model file is asked for
+# Ranges of the settings that scale values on the way through the network. Finite values far
+# outside them overflow float32 to inf/NaN in predict (head_scale 1e308, leaky_slope 1e30,
+# temperature 1e-308); training fits temperatures in [0.05, 20] (reaction.calibration).
+TEMPERATURE_RANGE = (1e-3, 1e3)
+MAX_HEAD_SCALE = 1e6  # the thesis uses 10
+LEAKY_SLOPE_RANGE = (0.0, 1.0)  # the thesis uses 0.01
 
 
 class ModelFileError(ValueError):
@@ -61,6 +67,14 @@ class DeviceError(ValueError):
 
 class FeatureMismatchError(ValueError):
     """Features made with a configuration the model was not trained on."""
+
+
+class PredictionError(ModelFileError):
+    """A model whose output is not finite on finite windows: ``str`` names its file."""
+
+
+class NonFiniteWindowsError(ValueError):
+    """Windows holding NaN or infinity were given to :meth:`MappingModel.predict`."""
 
 
 @dataclass(frozen=True)
@@ -88,6 +102,9 @@ class MappingConfig:
             raise ConfigError("at least one of embed_fau, embed_head must be > 0")
         if not 0.0 <= self.dropout < 1.0:
             raise ConfigError(f"dropout must be in [0, 1), got {self.dropout}")
+        lo, hi = LEAKY_SLOPE_RANGE
+        if not lo <= self.leaky_slope <= hi:
+            raise ConfigError(f"leaky_slope must be in [{lo:g}, {hi:g}], got {self.leaky_slope}")
         n = self.n_parameters
         if n > MAX_PARAMETERS:
             raise ConfigError(
@@ -230,6 +247,8 @@ def read_torch_file(path: str | Path, what: str = "model file") -> Any:
         raise ModelFileError(f"{path}: no such {what}")
     if path.is_dir():
         raise ModelFileError(f"{path}: the {what} is a folder, not a file")
+    if not path.is_file():  # opening a FIFO blocks until a writer comes, maybe forever
+        raise ModelFileError(f"{path}: the {what} is not a regular file (a FIFO, socket or device)")
     try:
         if not zipfile.is_zipfile(path):
             raise ModelFileError(
@@ -252,6 +271,16 @@ def read_torch_file(path: str | Path, what: str = "model file") -> Any:
         return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises many kinds for a corrupt or foreign file
         raise ModelFileError(f"{path}: not a readable {what} ({_short(e)})") from None
+
+
+def _not_float(state: dict[str, Any]) -> list[str]:
+    """Names of the weights that are not floating point (load_state_dict would silently cast
+    them); BatchNorm's ``num_batches_tracked`` is an integer counter."""
+    return [
+        k
+        for k, v in state.items()
+        if not k.endswith("num_batches_tracked") and not v.is_floating_point()
+    ]
 
 
 def _finite(state: dict[str, torch.Tensor]) -> list[str]:
@@ -277,11 +306,74 @@ def _atomic_save(payload: Any, path: Path) -> None:
 
 
 def _check_temperature(value: Any) -> float:
-    """A temperature as a float, or ValueError: finite and > 0 (a bool is not a number)."""
+    """A temperature as a float, or ValueError: a number in ``TEMPERATURE_RANGE`` (a bool is
+    not a number)."""
     ok = isinstance(value, int | float) and not isinstance(value, bool)
-    if not ok or not math.isfinite(value) or value <= 0:
-        raise ValueError(f"'temperature' must be a finite number > 0, got {value!r}")
+    lo, hi = TEMPERATURE_RANGE
+    if not ok or not math.isfinite(value) or not lo <= value <= hi:
+        raise ValueError(
+            f"'temperature' must be a finite number > 0 (in [{lo:g}, {hi:g}]), got {value!r}"
+        )
     return float(value)
+
+
+def _is_int(value: Any, low: int = 0) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= low
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _part_problem(rows: Any, what: str) -> str | None:
+    if not isinstance(rows, list):
+        return f"'split'.{what!r} is not a list of parts"
+    for row in rows:
+        ok = (
+            isinstance(row, list)
+            and len(row) == 3
+            and all(isinstance(v, str) for v in row[:2])
+            and row[2] in (None, "first", "second")
+        )
+        if not ok:
+            return f"'split'.{what!r} holds {row!r}, not [participant, episode, half]"
+    return None
+
+
+def metadata_problem(meta: dict[str, Any]) -> str | None:
+    """Why a model file's metadata cannot be read (None if it can): the fields that the
+    commands read back (the training history and its best epoch, the split, the training
+    settings, the dataset record) must have the shapes ``empathic train`` writes. Other keys
+    are free. Checked once, at load, so no reader has to distrust them."""
+    history = meta.get("history")
+    if history is not None:
+        if not isinstance(history, list):
+            return "'history' is not a list of epochs"
+        for i, entry in enumerate(history):
+            if not isinstance(entry, dict) or not _is_int(entry.get("epoch")):
+                return f"'history'[{i}] is not an epoch (an object with an integer 'epoch')"
+            for key in ("train_loss", "test_ce", "early_stopping_ce"):
+                if key in entry and not _is_number(entry[key]):
+                    return f"'history'[{i}].{key!r} is not a number: {entry[key]!r}"
+    if "best_epoch" in meta and not _is_int(meta["best_epoch"]):
+        return f"'best_epoch' must be an integer >= 0, got {meta['best_epoch']!r}"
+    if "split_seed" in meta and not _is_int(meta["split_seed"]):
+        return f"'split_seed' must be an integer >= 0, got {meta['split_seed']!r}"
+    for key in ("train_config", "params", "dataset", "split", "split_file"):
+        if key in meta and not isinstance(meta[key], dict):
+            return f"{key!r} is not an object: {type(meta[key]).__name__}"
+    split = meta.get("split", {})
+    for what in ("train", "test"):
+        if what in split:
+            bad = _part_problem(split[what], what)
+            if bad:
+                return bad
+    holdout = split.get("holdout", {})
+    if not isinstance(holdout, dict) or not all(
+        isinstance(k, str) and isinstance(v, str) for k, v in holdout.items()
+    ):
+        return "'split'.'holdout' is not an object of participant -> episode names"
+    return None
 
 
 @dataclass
@@ -298,6 +390,7 @@ class MappingModel:
     metadata: dict[str, Any] = field(default_factory=dict)
     temperature: float = 1.0
     members: list[ReactionMapping] = field(default_factory=list)
+    source: Path | None = field(default=None, compare=False)  # the file it was loaded from
 
     def __post_init__(self) -> None:
         self.temperature = _check_temperature(self.temperature)
@@ -368,17 +461,31 @@ class MappingModel:
             logits, _ = self.network(f, h)
             if t != 1.0:
                 logits = logits / t
-            return torch.softmax(logits, dim=1).cpu().numpy().astype(np.float64)
-        total = None
-        for net in self.members:
-            net.eval()
-            logits, _ = net(f, h)
-            p = torch.softmax(logits.double(), dim=1)
-            total = p if total is None else total + p
-        probs = total / len(self.members)
-        if t != 1.0:
-            probs = torch.softmax(torch.log(probs.clamp_min(1e-300)) / t, dim=1)
-        return probs.cpu().numpy()
+            probs = torch.softmax(logits, dim=1).cpu().numpy().astype(np.float64)
+        else:
+            total = None
+            for net in self.members:
+                net.eval()
+                logits, _ = net(f, h)
+                p = torch.softmax(logits.double(), dim=1)
+                total = p if total is None else total + p
+            probs = total / len(self.members)
+            if t != 1.0:
+                probs = torch.softmax(torch.log(probs.clamp_min(1e-300)) / t, dim=1)
+            probs = probs.cpu().numpy()
+        if not np.isfinite(probs).all():
+            self._refuse_non_finite(f, h)
+        return probs
+
+    def _refuse_non_finite(self, fau: torch.Tensor, head: torch.Tensor) -> None:
+        """Say who is to blame for a NaN or infinite prediction: the windows, or the model."""
+        if not (bool(torch.isfinite(fau).all()) and bool(torch.isfinite(head).all())):
+            raise NonFiniteWindowsError("the windows hold NaN or infinite feature values")
+        where = self.source if self.source is not None else "the model"
+        raise PredictionError(
+            f"{where}: predicts NaN or infinite probabilities on finite windows (its weights"
+            " or settings overflow)"
+        )
 
     def predict_window(self, window: Window, feature_config: FeatureConfig) -> np.ndarray:
         return self.predict(window.fau[None], window.head[None], feature_config)[0]
@@ -449,6 +556,9 @@ class MappingModel:
                 raise ModelFileError(f"{path}: {where} is not a dict of named tensors")
         if not isinstance(meta, dict):
             raise ModelFileError(f"{path}: 'metadata' is not a dict")
+        bad_meta = metadata_problem(meta)
+        if bad_meta:
+            raise ModelFileError(f"{path}: metadata {bad_meta}")
         try:
             temperature = _check_temperature(payload.get("temperature", 1.0))
         except ValueError as e:
@@ -458,6 +568,11 @@ class MappingModel:
             features = FeatureConfig.from_dict(payload.get("feature_config"))
         except (ConfigError, ValueError, TypeError) as e:
             raise ModelFileError(f"{path}: {e}") from None
+        if abs(features.head_scale) > MAX_HEAD_SCALE:
+            raise ModelFileError(
+                f"{path}: feature config 'head_scale' must be in [-{MAX_HEAD_SCALE:g},"
+                f" {MAX_HEAD_SCALE:g}], got {features.head_scale!r}"
+            )
         total = config.n_parameters * len(states)
         if total > MAX_PARAMETERS:  # before any member is allocated
             raise ModelFileError(
@@ -465,9 +580,12 @@ class MappingModel:
                 f" {total:,} in all, at most {MAX_PARAMETERS:,} are allowed"
             )
         for i, state in enumerate(states):
+            which = f"member {i}: " if key == "members" else ""
+            bad = _not_float(state)
+            if bad:
+                raise ModelFileError(f"{path}: integer weights ({which}{', '.join(bad[:3])})")
             bad = _finite(state)
             if bad:
-                which = f"member {i}: " if key == "members" else ""
                 raise ModelFileError(f"{path}: non-finite weights ({which}{', '.join(bad[:3])})")
         members = []
         for i, state in enumerate(states):
@@ -487,6 +605,7 @@ class MappingModel:
         target = pick_device(device)
         for network in members:
             network.to(target).eval()
+        model.source = path
         return model
 
 
@@ -514,6 +633,9 @@ def import_original(
     for name, w in (("facs_input", fau_w), ("pose_input", head_w), ("out", out_w)):
         if w.ndim != 2 or min(w.shape) < 1:
             raise ModelFileError(f"{name}.weight has shape {tuple(w.shape)}, not a 2-d matrix")
+    bad = _not_float(state_dict)
+    if bad:
+        raise ModelFileError(f"integer weights ({', '.join(bad[:3])})")
     bad = _finite(state_dict)
     if bad:
         raise ModelFileError(f"non-finite weights ({', '.join(bad[:3])})")

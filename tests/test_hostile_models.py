@@ -1,0 +1,210 @@
+"""Model files that torch reads but whose content is wrong, given to every command that reads a
+model: each is refused with exit 2 naming the file (never an internal error), and nothing is
+written. Also the inputs beside them: a FIFO as the model, out-of-range --lambda and
+--repetitions, and a participant file whose simulation seed numpy cannot take."""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from app.cli import main
+from belief.posterior import kl_divergence, soft_truth
+from reaction.mapping import MappingModel, ModelFileError, PredictionError
+
+
+@pytest.fixture(scope="module")
+def trained(tiny_dataset, tmp_path_factory):
+    """A model trained for one epoch on the tiny dataset, and its payload as torch reads it."""
+    path = tmp_path_factory.mktemp("trained") / "m.pt"
+    code = main(["train", str(tiny_dataset), "--max-epochs", "1", "--out", str(path)])
+    assert code == 0
+    return path, torch.load(path, weights_only=True)
+
+
+def _meta(key, value):
+    def edit(p):
+        p["metadata"][key] = value
+
+    return edit
+
+
+def _set(section, key, value):
+    def edit(p):
+        p[section][key] = value
+
+    return edit
+
+
+def _temperature(p):
+    p["temperature"] = 1e-308
+
+
+def _int_weights(p):
+    p["state_dict"]["out.weight"] = p["state_dict"]["out.weight"].to(torch.int32)
+
+
+# name -> (edit of the payload, a word the error names)
+HOSTILE = {
+    "history a string": (_meta("history", "abc"), "history"),
+    "history of ints": (_meta("history", [1, 2, 3]), "history"),
+    "history a dict": (_meta("history", {"epoch": 1}), "history"),
+    "history of strings": (
+        _meta("history", [{"epoch": "one", "train_loss": "x", "test_ce": "y"}]),
+        "history",
+    ),
+    "best epoch a string": (_meta("best_epoch", "three"), "best_epoch"),
+    "train config a string": (_meta("train_config", "abc"), "train_config"),
+    "params a string": (_meta("params", "abc"), "params"),
+    "split a string": (_meta("split", "abc"), "split"),
+    "split parts garbage": (_meta("split", {"train": "x", "test": 5, "holdout": {}}), "split"),
+    "split holdout a list": (_meta("split", {"holdout": [1, 2]}), "holdout"),
+    "split seed negative": (_meta("split_seed", -5), "split_seed"),
+    "head scale 1e308": (_set("feature_config", "head_scale", 1e308), "head_scale"),
+    "leaky slope 1e30": (_set("mapping_config", "leaky_slope", 1e30), "leaky_slope"),
+    "temperature 1e-308": (_temperature, "temperature"),
+    "integer weights": (_int_weights, "out.weight"),
+}
+
+
+def _commands(model, dataset, out):
+    frames = dataset / "P01" / "episode_1" / "frames.csv"
+    return {
+        "model info": ("model", "info", model),
+        "evaluate": ("evaluate", model, dataset, "--out", out),
+        "evaluate --baselines": ("evaluate", model, dataset, "--out", out, "--baselines"),
+        "evaluate-priors": ("evaluate-priors", model, dataset, "--out", out, "--repetitions", 2),
+        "features --config": ("features", frames, "--config", model, "--out", out / "f.csv"),
+    }
+
+
+def _run(capsys, *args):
+    code = main([str(a) for a in args])
+    captured = capsys.readouterr()
+    assert "Traceback" not in captured.err and "internal error" not in captured.err
+    return code, captured.out, captured.err
+
+
+def _last_line(err: str) -> str:
+    return err.rstrip().split("\n")[-1].split("\r")[-1]  # after a progress bar, if any
+
+
+@pytest.mark.parametrize("case", sorted(HOSTILE))
+def test_a_hostile_model_is_refused_by_every_command_naming_it(
+    case, trained, tiny_dataset, tmp_path, capsys
+):
+    edit, word = HOSTILE[case]
+    payload = copy.deepcopy(trained[1])
+    edit(payload)
+    bad = tmp_path / "bad.pt"
+    torch.save(payload, bad)
+    out = tmp_path / "out"
+    for name, args in _commands(bad, tiny_dataset, out).items():
+        code, _, err = _run(capsys, *args)
+        line = _last_line(err)
+        assert code == 2 and line.startswith(f"empathic: error: {bad}: "), (name, err)
+        assert word in line, (name, line)
+        assert not out.exists(), (name, sorted(os.listdir(out)))
+
+
+def test_a_history_without_losses_is_refused_by_evaluate_before_any_output(
+    trained, tiny_dataset, tmp_path, capsys
+):
+    payload = copy.deepcopy(trained[1])
+    payload["metadata"]["history"] = [{"epoch": 1}]
+    bad = tmp_path / "bad.pt"
+    torch.save(payload, bad)
+    out = tmp_path / "out"
+    code, _, err = _run(capsys, "evaluate", bad, tiny_dataset, "--out", out)
+    line = _last_line(err)
+    assert code == 2 and line.startswith(f"empathic: error: {bad}: "), err
+    assert "train_loss" in line and "loss profile" in line
+    assert not out.exists()
+    # the model itself is usable: model info reads it
+    assert _run(capsys, "model", "info", bad)[0] == 0
+
+
+def test_a_model_predicting_nan_is_an_error_naming_its_file(trained):
+    payload = copy.deepcopy(trained[1])
+    # finite weights that overflow float32 on the way through the network
+    payload["state_dict"]["out.weight"].fill_(3e38)
+    payload["state_dict"]["out.bias"].fill_(-3e38)
+    path = trained[0].parent / "overflowing.pt"
+    torch.save(payload, path)
+    model = MappingModel.load(path)
+    rng = np.random.default_rng(0)
+    w = model.features.window
+    fau, head = rng.random((4, w, 35)), rng.normal(size=(4, w, 54))
+    with pytest.raises(PredictionError) as e:
+        model.predict(fau, head, model.features)
+    assert str(e.value).startswith(f"{path}: ") and isinstance(e.value, ModelFileError)
+
+
+@pytest.mark.timeout(30)
+def test_a_fifo_as_the_model_is_refused_without_opening_it(tmp_path, tiny_dataset, capsys):
+    fifo = tmp_path / "m.pt"
+    os.mkfifo(fifo)
+    out = tmp_path / "out"
+    for name, args in _commands(fifo, tiny_dataset, out).items():
+        code, _, err = _run(capsys, *args)
+        line = _last_line(err)
+        assert code == 2 and line.startswith(f"empathic: error: {fifo}: "), (name, err)
+        assert "not a regular file" in line
+        assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("option", "value"),
+    [
+        ("--lambda", "1000"),
+        ("--lambda", "1e308"),
+        ("--lambda", "-1e308"),
+        ("--lambda", "-1"),
+        ("--repetitions", "1000000000"),
+    ],
+)
+def test_evaluate_priors_refuses_out_of_range_options(
+    option, value, trained, tiny_dataset, tmp_path, capsys
+):
+    out = tmp_path / "out"
+    args = ["evaluate-priors", trained[0], tiny_dataset, "--out", out, f"{option}={value}"]
+    try:
+        code = main([str(a) for a in args])
+    except SystemExit as e:  # argparse's usage error
+        code = e.code
+    err = capsys.readouterr().err
+    assert code == 2 and option in err and "out of range" in err, err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("lam", [1000.0, 1e308, -1e308])
+def test_the_kl_from_a_sharp_soft_truth_is_finite(lam):
+    # the soft truth's other rankings underflow to exactly 0: 0 log 0 counts as 0, not NaN
+    truth = soft_truth(lam)
+    assert np.count_nonzero(truth == 0) >= 3
+    uniform = np.log(np.full((2, 6), 1 / 6))
+    np.testing.assert_allclose(kl_divergence(truth, uniform), np.log(6))
+
+
+def test_a_negative_simulation_seed_is_flagged_and_the_ideal_observer_leaves_it_out(
+    trained, tiny_dataset, tmp_path, capsys
+):
+    data = tmp_path / "data"
+    shutil.copytree(tiny_dataset, data)
+    meta_path = data / "P01" / "participant.json"
+    meta = json.loads(meta_path.read_text())
+    meta["reaction_params"]["seed"] = -1
+    meta_path.write_text(json.dumps(meta))
+    code, out, err = _run(capsys, "dataset", "check", data)
+    assert code == 1 and "'seed' must be an integer >= 0" in out + err, out + err
+    report = tmp_path / "report"
+    code, out, err = _run(capsys, "evaluate", trained[0], data, "--out", report, "--baselines")
+    assert code == 0, err
+    skipped = json.loads((report / "report.json").read_text())["baselines"]["ideal observer"]
+    assert "P01" in skipped["skipped"] and "seed" in skipped["skipped"]
