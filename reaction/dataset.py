@@ -138,6 +138,8 @@ def read_annotations(path: Path) -> tuple[list[str], np.ndarray, np.ndarray]:
     2 would become a training target); timestamps finite. Raises DatasetError naming the
     file and line."""
     path = Path(path)
+    if path.exists() and not path.is_file():  # a FIFO would block the read for ever
+        raise DatasetError(f"{path}: not a regular file (a folder, FIFO, socket or device)")
     try:
         raw = path.read_bytes()
     except OSError as e:
