@@ -71,7 +71,7 @@ def _payout(args: argparse.Namespace) -> int:
     from app.study.store import Store, check_pid
 
     pid = check_pid(args.participant, args.store)
-    with Store.open(args.store, create=False) as store:
+    with Store.open(args.store, readonly=True) as store:  # never written: not even a WAL
         if store.participant(pid) is None:
             known = ", ".join(p["pid"] for p in store.participants()[:10]) or "none"
             raise CommandError(args.store, f"no participant {pid!r} (known: {known})")

@@ -49,8 +49,9 @@ def test_the_sorting_table_and_a_configured_one():
     e = episode_entries(table, "x", ["passenger", "parked_car", "passenger"])
     assert [x.amount for x in e] == [-2.5, 5.75]
     assert PayoutTable.from_dict(table.to_dict()) == table
-    with pytest.raises(PayoutError, match="no amount for 'road_block'"):
-        episode_entries(table, "x", ["road_block"])
+    # a left-out reward keeps its default (docs/store.md)
+    assert table.rewards["road_block"] == -1
+    assert [x.amount for x in episode_entries(table, "x", ["road_block"])] == [-2.5, -1]
 
 
 @pytest.mark.parametrize(

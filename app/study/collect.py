@@ -193,16 +193,27 @@ def plan_episodes(config: CollectConfig) -> list[EpisodeSpec]:
 
 
 def check_records(config: CollectConfig) -> None:
-    """Every planned record file is there and readable (before anything starts)."""
+    """Every planned record file is there and reads as an episode (before anything starts:
+    a garbage file found mid-session would leave a store and a half-run session behind)."""
     if config.recorded is None:
         return
     folder = Path(config.records_dir or ".")
     if not folder.is_dir():
         raise CollectError(f"--records {folder}: not a folder")
-    for spec in plan_episodes(config):
+    specs = [s for s in plan_episodes(config) if s.kind == "recorded"]
+    for spec in specs:
         path = folder / spec.source
         if not path.is_file():
             raise CollectError(f"{path}: no such record file (--records names its folder)")
+    for spec in specs:  # every file is parsed here, not only found
+        path = folder / spec.source
+        try:
+            load_episode(spec, config)
+        except CollectError:
+            raise
+        except ValueError as e:  # RecordError, or a record whose grids make no episode
+            text = str(e)
+            raise CollectError(text if text.startswith(str(path)) else f"{path}: {text}") from None
 
 
 def load_episode(spec: EpisodeSpec, config: CollectConfig, level: Level | None = None) -> Episode:

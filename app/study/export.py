@@ -13,13 +13,16 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import statistics
+import tempfile
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 from app.errors import CommandError
-from app.study.store import SCHEMA_VERSION, Store
+from app.study.store import SCHEMA_VERSION, Store, StoreError
 from reaction.dataset import DatasetWriter
 from reaction.timeline import (
     OBJECT_NAMES,
@@ -145,6 +148,8 @@ def _gather(stores: Sequence[Store], report: ExportReport) -> dict[str, dict[str
                         continue
                     try:
                         tl = episode_timeline_from_store(store, row)
+                    except StoreError:
+                        raise  # a damaged store is an error, not an episode to leave out
                     except (TimelineError, ValueError) as e:
                         report.left_out.append(f"{what}: {e}")
                         continue
@@ -169,7 +174,7 @@ def export_dataset(
     its consent and metadata are identical (else CommandError), and then their episodes are
     joined in recording order."""
     report = ExportReport()
-    with open_stores(paths) as stores:
+    with open_stores(paths) as stores, _staged(Path(out)) as stage:
         people = _gather(stores, report)
         for pid, entry in list(people.items()):
             entry["episodes"].sort(key=lambda e: e.key)
@@ -179,7 +184,7 @@ def export_dataset(
         if not people:
             raise CommandError(paths[0], "no finished episode to export in the store(s)")
         writer = DatasetWriter(
-            out,
+            stage,
             {
                 "name": "collected stage-1 dataset",
                 "simulated": False,
@@ -215,12 +220,44 @@ def export_dataset(
 
 
 @contextlib.contextmanager
+def _staged(out: Path) -> Iterator[Path]:
+    """A hidden new folder beside ``out`` to write into; on success its contents become
+    ``out`` (renamed whole when ``out`` is absent or empty, else moved in entry by entry,
+    replacing - ``--force``), on any failure it is removed: a failed export leaves nothing."""
+    parent = out.absolute().parent
+    parent.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(stage, 0o777 & ~umask)  # as a plain mkdir would make it, not mkdtemp's 0700
+    try:
+        yield stage
+        if out.is_dir() and not any(out.iterdir()):
+            out.rmdir()
+        if not out.exists():
+            os.replace(stage, out)
+            return
+        for entry in sorted(stage.iterdir()):
+            target = out / entry.name
+            if target.is_dir() and not target.is_symlink():
+                shutil.rmtree(target)
+            elif target.exists() or target.is_symlink():
+                target.unlink()
+            os.replace(entry, target)
+        stage.rmdir()
+    finally:
+        if stage.exists():
+            shutil.rmtree(stage, ignore_errors=True)
+
+
+@contextlib.contextmanager
 def open_stores(paths: Sequence[str | os.PathLike[str]]) -> Iterator[list[Store]]:
-    """Open every store for reading (never created); close them all on exit."""
+    """Open every store read-only (checked page by page, never written); close them all on
+    exit."""
     stores: list[Store] = []
     try:
         for p in paths:
-            stores.append(Store.open(p, create=False))
+            stores.append(Store.open(p, readonly=True))
         yield stores
     finally:
         for s in stores:

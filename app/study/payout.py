@@ -72,7 +72,9 @@ class PayoutTable:
 
     @classmethod
     def from_dict(cls, data: Any, where: str = "payout table") -> PayoutTable:
-        """A table from its JSON form; missing keys keep the defaults, unknown keys are refused."""
+        """A Robotaxi table from its JSON form (``where`` names its file in errors): a key
+        left out keeps its default - also inside ``rewards``, which are merged into the
+        default amounts - and unknown keys or object names are refused."""
         if not isinstance(data, dict):
             raise PayoutError(f"{where}: must be a JSON object with start, lease and rewards")
         unknown = sorted(set(data) - {"start", "lease", "rewards"})
@@ -80,11 +82,20 @@ class PayoutTable:
             raise PayoutError(f"{where}: unknown key(s) {', '.join(unknown)}")
         d = cls()
         start, lease = data.get("start", d.start), data.get("lease", d.lease)
-        rewards = data.get("rewards", d.rewards)
+        given = data.get("rewards", DEFAULT_REWARDS)
+        if not isinstance(given, Mapping) or not given:
+            raise PayoutError(f"{where}: rewards must be a non-empty object of name: dollars")
+        strange = sorted(str(k) for k in given if k not in DEFAULT_REWARDS)
+        if strange:
+            raise PayoutError(
+                f"{where}: rewards: unknown object name(s) {', '.join(map(repr, strange))}"
+                f" (the objects are {', '.join(DEFAULT_REWARDS)})"
+            )
+        rewards = {**DEFAULT_REWARDS, **given}
         problem = _table_problem(start, lease, rewards)
         if problem:
             raise PayoutError(f"{where}: {problem}")
-        return cls(float(start), float(lease), dict(rewards))
+        return cls(float(start), float(lease), rewards)
 
 
 def _money_problem(x: Any, what: str) -> str | None:

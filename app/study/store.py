@@ -17,6 +17,7 @@ One connection per Store, shared by threads under a lock (``check_same_thread=Fa
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import math
 import os
@@ -39,6 +40,9 @@ SESSION_KINDS: tuple[str, ...] = ("collect", "online")
 EPISODE_KINDS: tuple[str, ...] = ("practice", "recorded", "mixed")
 SESSION_STATUSES: tuple[str, ...] = ("running", "done", "aborted", "withdrawn")
 PID_RE = re.compile(r"[A-Za-z0-9_-]{1,32}")
+LEDGER_KINDS: tuple[str, ...] = ("start", "lease", "earnings", "adjustment")
+MAX_CENTS: int = 10**9  # $10M: any ledger entry beyond it is damage, not a payment
+_MAX_REAL = 1e12  # seconds, offsets, rewards, feature values: anything beyond is damage
 _N_VALUES = 6 + 17 + 18  # pose, au_r, au_c per frame, float64 in one blob
 _SQLITE_MAGIC = b"SQLite format 3\x00"
 
@@ -222,6 +226,7 @@ class Store:
         self._failed: str | None = None
         self._open_episodes: dict[int, bool] = {}  # id -> finished, a cache for add_*
         self._closed = False
+        self._tidy = False  # remove the -wal/-shm a read-only open made, at close
         self._stop = threading.Event()
         self._flusher = threading.Thread(target=self._flush_loop, name="store-flush", daemon=True)
         self._flusher.start()
@@ -229,11 +234,27 @@ class Store:
     # --- opening ---------------------------------------------------------------------------------
 
     @classmethod
-    def open(cls, path: str | os.PathLike[str], *, create: bool = True) -> Store:
+    def open(
+        cls,
+        path: str | os.PathLike[str],
+        *,
+        create: bool = True,
+        readonly: bool = False,
+        check: bool | None = None,
+    ) -> Store:
         """Open the store at ``path``; create it (and its folder, 0700; the file 0600) when it
         is absent and ``create``. Raises StoreError for a folder, a missing store (without
-        ``create``), a corrupt file, another application's database or a newer schema."""
+        ``create``), a corrupt file, another application's database or a newer schema.
+
+        ``readonly`` (never creates) opens the file with SQLite's ``mode=ro``: nothing is
+        written to it, not even a leftover WAL checkpointed into it - for payout, export and
+        replay. ``check`` runs ``PRAGMA quick_check`` (every page read once: damage anywhere
+        is found now, not in the middle of a command); by default on read-only opens only."""
         p = Path(path)
+        if readonly:
+            create = False
+        if check is None:
+            check = readonly
         if p.is_dir():
             raise StoreError(f"{p}: is a folder, not a store file")
         fresh = False
@@ -265,19 +286,34 @@ class Store:
                     f"{p}: not an empathic store: not an SQLite database (corrupt, or another"
                     " kind of file)"
                 )
+        # a read-only open leaves SQLite's -wal and -shm files behind; they are tidied away at
+        # close when they were not there before (see _tidy)
+        tidy = readonly and not any(Path(f"{p}{x}").exists() for x in ("-wal", "-shm"))
         try:
-            conn = sqlite3.connect(p, isolation_level=None, check_same_thread=False, timeout=10)
+            target: str | Path = p
+            if readonly:
+                target = f"{p.resolve().as_uri()}?mode=ro"
+            conn = sqlite3.connect(
+                target, isolation_level=None, check_same_thread=False, timeout=10, uri=readonly
+            )
+            conn.text_factory = _text
         except sqlite3.Error as e:
             raise StoreError(f"{p}: cannot open the store ({e})") from None
         try:
-            _prepare(conn, p, fresh=fresh)
+            _prepare(conn, p, fresh=fresh, readonly=readonly, check=check)
         except StoreError:
             conn.close()
+            if tidy:
+                _tidy(p)
             raise
         except sqlite3.Error as e:
             conn.close()
+            if tidy:
+                _tidy(p)
             raise StoreError(f"{p}: the store is corrupt or unreadable ({e})") from None
-        return cls(p, conn)
+        store = cls(p, conn)
+        store._tidy = tidy
+        return store
 
     def close(self) -> None:
         """Commit what is buffered and close. Safe to call twice."""
@@ -292,6 +328,8 @@ class Store:
             with self._lock:
                 self._closed = True
                 self._conn.close()
+            if self._tidy:
+                _tidy(self.path)
         if self._failed:
             raise StoreError(self._failed)
 
@@ -425,14 +463,14 @@ class Store:
     def participant(self, pid: str) -> dict | None:
         """``{"pid", "consent_data", "consent_video", "meta", "created"}`` or None."""
         with self._sql() as c:
-            row = c.execute("SELECT * FROM participants WHERE pid = ?", (pid,)).fetchone()
-        return None if row is None else _participant(row)
+            row = c.execute("SELECT rowid, * FROM participants WHERE pid = ?", (pid,)).fetchone()
+        return None if row is None else _participant(self.path, row)
 
     def participants(self) -> list[dict]:
         """Every participant, in the order they were added."""
         with self._sql() as c:
-            rows = c.execute("SELECT * FROM participants ORDER BY created, pid").fetchall()
-        return [_participant(r) for r in rows]
+            rows = c.execute("SELECT rowid, * FROM participants ORDER BY created, pid").fetchall()
+        return [_participant(self.path, r) for r in rows]
 
     def _need_participant(self, pid: str) -> dict:
         check_pid(pid, self.path)
@@ -477,7 +515,7 @@ class Store:
             row = c.execute("SELECT * FROM sessions WHERE id = ?", (session_id,)).fetchone()
         if row is None:
             raise StoreError(f"{self.path}: no session {session_id!r}")
-        return _session(row)
+        return _session(self.path, row)
 
     def sessions(self, pid: str | None = None) -> list[dict]:
         """Every session (of ``pid``), oldest first."""
@@ -487,7 +525,7 @@ class Store:
             else:
                 rows = c.execute("SELECT * FROM sessions WHERE pid = ? ORDER BY id", (pid,))
                 rows = rows.fetchall()
-        return [_session(r) for r in rows]
+        return [_session(self.path, r) for r in rows]
 
     def unfinished_session(self, pid: str) -> int | None:
         """The id of ``pid``'s latest session still marked running (to resume), or None."""
@@ -575,7 +613,7 @@ class Store:
             row = c.execute("SELECT * FROM episodes WHERE id = ?", (episode_id,)).fetchone()
         if row is None:
             raise StoreError(f"{self.path}: no episode {episode_id!r}")
-        return _episode(row)
+        return _episode(self.path, row)
 
     def episodes(self, session_id: int) -> list[dict]:
         """The session's episodes by index (and attempt): ``{"id", "session_id", "index",
@@ -586,7 +624,7 @@ class Store:
             rows = c.execute(
                 "SELECT * FROM episodes WHERE session_id = ? ORDER BY idx, attempt", (session_id,)
             ).fetchall()
-        return [_episode(r) for r in rows]
+        return [_episode(self.path, r) for r in rows]
 
     # --- streams ---------------------------------------------------------------------------------
 
@@ -680,15 +718,20 @@ class Store:
 
     def steps(self, episode_id: int) -> list[dict]:
         """``{"step", "game_t", "action", "reward", "obj", "state"}`` in step order."""
-        rows = self._episode_rows("steps", ("step", "game_t", "action", "reward", "obj", "state"),
+        rows = self._episode_rows("steps", "step, game_t, action, reward, obj, state",
                                   episode_id, order="step")  # fmt: skip
-        return [{**r, "state": json.loads(r["state"])} for r in rows]
+        out = [_step(self.path, episode_id, r) for r in rows]
+        for a, b in itertools.pairwise(out):
+            if b["game_t"] < a["game_t"]:
+                raise _Row(self.path, "steps", f"(episode {episode_id}, step {b['step']})").fail(
+                    f"game_t {b['game_t']!r} is before the previous step's {a['game_t']!r}"
+                )
+        return out
 
     def events(self, episode_id: int) -> list[dict]:
         """``{"step", "game_t", "obj", "reward", "label"}`` in the order added."""
-        return self._episode_rows(
-            "events", ("step", "game_t", "obj", "reward", "label"), episode_id
-        )
+        rows = self._episode_rows("events", "rowid, step, game_t, obj, reward, label", episode_id)
+        return [_event(self.path, r) for r in rows]
 
     def frames(self, episode_id: int) -> FrameStream:
         """The episode's frames as one stream (camera clock), in arrival order."""
@@ -697,20 +740,14 @@ class Store:
             source = c.execute("SELECT source FROM episodes WHERE id = ?", (episode_id,))
             source = source.fetchone()
             rows = c.execute(
-                "SELECT t, success, frame, confidence, vals FROM frames WHERE episode_id = ?"
+                "SELECT rowid, t, success, frame, confidence, vals FROM frames WHERE episode_id = ?"
                 " ORDER BY rowid",
                 (episode_id,),
             ).fetchall()
-        n = len(rows)
-        vals = np.frombuffer(b"".join(r[4] for r in rows), dtype="<f8").reshape(n, _N_VALUES)
-        vals = vals.astype(float)
-        frame = None if any(r[2] is None for r in rows) else np.array([r[2] for r in rows], int)
-        conf = None if any(r[3] is None for r in rows) else np.array([r[3] for r in rows], float)
-        if n == 0:
-            frame = conf = None
+        t, success, frame, conf, vals = _frames(self.path, rows)
         return FrameStream(
-            np.array([r[0] for r in rows], dtype=float),
-            np.array([bool(r[1]) for r in rows], dtype=bool),
+            t,
+            success,
             vals[:, :6],
             vals[:, 6:23],
             vals[:, 23:],
@@ -721,19 +758,19 @@ class Store:
 
     def offsets(self, episode_id: int) -> list[dict]:
         """``{"wall", "offset", "rtt", "camera_t"}`` in the order measured."""
-        return self._episode_rows("offsets", ("wall", "offset", "rtt", "camera_t"), episode_id)
+        rows = self._episode_rows("offsets", "rowid, wall, offset, rtt, camera_t", episode_id)
+        return [_offset(self.path, r) for r in rows]
 
     def _episode_rows(
-        self, table: str, columns: tuple[str, ...], episode_id: int, order: str = "rowid"
-    ) -> list[dict]:
-        """An episode's rows of one stream table as dicts (buffered rows flushed first)."""
+        self, table: str, columns: str, episode_id: int, order: str = "rowid"
+    ) -> list[tuple]:
+        """An episode's raw rows of one stream table (buffered rows flushed first)."""
         self.flush()
         with self._sql() as c:
-            rows = c.execute(
-                f"SELECT {', '.join(columns)} FROM {table} WHERE episode_id = ? ORDER BY {order}",
+            return c.execute(
+                f"SELECT {columns} FROM {table} WHERE episode_id = ? ORDER BY {order}",
                 (episode_id,),
             ).fetchall()
-        return [dict(zip(columns, r, strict=True)) for r in rows]
 
     def messages(self, episode_id: int) -> Iterator[tuple[str, bytes, float]]:
         """``(topic, payload, wall)`` in arrival order, read page by page (sessions are long)."""
@@ -749,7 +786,8 @@ class Store:
             if not rows:
                 return
             for r in rows:
-                yield r[1], bytes(r[2]), r[3]
+                c = _Row(self.path, "messages", r[0])
+                yield c.text("topic", r[1]), c.blob("payload", r[2]), c.real("wall", r[3])
             last = rows[-1][0]
 
     # --- survey and video ------------------------------------------------------------------------
@@ -767,7 +805,9 @@ class Store:
         with self._sql() as c:
             row = c.execute("SELECT answers FROM surveys WHERE session_id = ?", (session_id,))
             row = row.fetchone()
-        return None if row is None else json.loads(row[0])
+        return (
+            None if row is None else _Row(self.path, "surveys", session_id).json("answers", row[0])
+        )
 
     def video_path(self, episode_id: int, suffix: str = ".mp4") -> Path:
         """Where an episode's raw video belongs: ``<store>.videos/<pid>/episode-<id><suffix>``
@@ -810,7 +850,14 @@ class Store:
         with self._sql() as c:
             row = c.execute("SELECT path, timestamps FROM videos WHERE episode_id = ?",
                             (episode_id,)).fetchone()  # fmt: skip
-        return None if row is None else (row[0], np.frombuffer(row[1], dtype="<f8").copy())
+        if row is None:
+            return None
+        c = _Row(self.path, "videos", episode_id)
+        path, blob = c.text("path", row[0]), c.blob("timestamps", row[1])
+        ts = np.frombuffer(blob, dtype="<f8") if len(blob) % 8 == 0 else None
+        if ts is None or not np.isfinite(ts).all():
+            raise c.fail("timestamps are not finite float64 numbers")
+        return path, ts.copy()
 
     # --- the payout ledger -----------------------------------------------------------------------
 
@@ -835,6 +882,10 @@ class Store:
         cents = round(value * 100)
         if abs(value * 100 - cents) > 1e-6:
             raise StoreError(f"{self.path}: amount {amount!r} is not a whole number of cents")
+        if abs(cents) > MAX_CENTS:
+            raise StoreError(f"{self.path}: amount {amount!r} is beyond ${MAX_CENTS // 100:,}")
+        if kind not in LEDGER_KINDS:
+            raise StoreError(f"{self.path}: ledger kind {kind!r} is not one of {LEDGER_KINDS}")
         with self._sql() as c:
             c.execute("PRAGMA synchronous = FULL")
             try:
@@ -867,22 +918,39 @@ class Store:
                 " WHERE pid = ? ORDER BY seq",
                 (pid,),
             ).fetchall()
-        keys = ("seq", "key", "kind", "amount", "note", "session_id", "episode_id", "wall")
-        out = []
-        for r in rows:
-            d = dict(zip(keys, r, strict=True))
-            d["amount"] = r[3] / 100
-            out.append(d)
-        return out
+        return [_ledger_row(self.path, r) for r in rows]
 
     def balance(self, pid: str) -> float:
         """The sum of ``pid``'s ledger (exact: summed in cents)."""
         with self._sql() as c:
-            row = c.execute("SELECT COALESCE(SUM(cents), 0) FROM ledger WHERE pid = ?", (pid,))
-            return row.fetchone()[0] / 100
+            rows = c.execute(
+                "SELECT seq, key, kind, cents, note, session_id, episode_id, wall FROM ledger"
+                " WHERE pid = ?",
+                (pid,),
+            ).fetchall()
+        return sum(round(_ledger_row(self.path, r)["amount"] * 100) for r in rows) / 100
 
 
 # --- helpers -------------------------------------------------------------------------------------
+
+
+def _tidy(path: Path) -> None:
+    """Remove the empty -wal and the -shm a read-only connection left beside ``path``.
+
+    SQLite removes them when its last read-write connection closes, so one is opened and
+    closed: with the WAL empty nothing reaches the main file, and while another process has
+    the store open SQLite leaves both files alone. A WAL that holds data is never touched."""
+    wal = Path(f"{path}-wal")
+    try:
+        if (wal.exists() and wal.stat().st_size > 0) or Path(f"{path}-journal").exists():
+            return  # data SQLite would write into the main file (a WAL or a hot journal)
+        conn = sqlite3.connect(path, timeout=0.1)
+        try:
+            conn.execute("SELECT COUNT(*) FROM sqlite_master").fetchone()
+        finally:
+            conn.close()
+    except (OSError, sqlite3.Error):
+        pass  # a read-only folder or a busy store: the files stay, as SQLite would leave them
 
 
 def _describe(e: sqlite3.Error) -> str:
@@ -897,7 +965,64 @@ def _tables(conn: sqlite3.Connection) -> list[str]:
     return [r[0] for r in rows.fetchall() if not r[0].startswith("sqlite_")]
 
 
-def _prepare(conn: sqlite3.Connection, path: Path, *, fresh: bool) -> None:
+class _BadText(bytes):
+    """A TEXT value that is not UTF-8 (only damage makes one): the row checks refuse it."""
+
+
+def _text(raw: bytes) -> str | _BadText:
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError:
+        return _BadText(raw)
+
+
+def _schema_columns() -> dict[str, list[str]]:
+    """Table -> column names of the current schema, built in memory from MIGRATIONS (about a
+    millisecond; not cached, so a migration added at run time counts)."""
+    mem = sqlite3.connect(":memory:")
+    try:
+        for statements in MIGRATIONS:
+            for statement in statements:
+                mem.execute(statement)
+        return _columns(mem)
+    finally:
+        mem.close()
+
+
+def _columns(conn: sqlite3.Connection) -> dict[str, list[str]]:
+    return {
+        t: [r[1] for r in conn.execute(f"PRAGMA table_info({t})").fetchall()] for t in _tables(conn)
+    }
+
+
+def _check_schema(conn: sqlite3.Connection, path: Path, *, check: bool) -> None:
+    """Every table and column the schema expects is there (a dropped or altered table is
+    damage), and with ``check`` every page reads back (``PRAGMA quick_check``)."""
+    have = _columns(conn)
+    for table, cols in _schema_columns().items():
+        if table not in have:
+            raise StoreError(f"{path}: the store is corrupt: table {table} is missing")
+        if have[table] != cols:
+            raise StoreError(
+                f"{path}: the store is corrupt: table {table} has columns"
+                f" {', '.join(have[table])}, not {', '.join(cols)}"
+            )
+    if check:
+        rows = conn.execute("PRAGMA quick_check(5)").fetchall()
+        problems = [" ".join(str(r[0]).split()) for r in rows]  # one line, as errors are
+        if problems != ["ok"]:
+            more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+            raise StoreError(f"{path}: the store is corrupt: {problems[0][:160]}{more}")
+
+
+def _prepare(
+    conn: sqlite3.Connection,
+    path: Path,
+    *,
+    fresh: bool,
+    readonly: bool = False,
+    check: bool = False,
+) -> None:
     """Recognise, migrate and configure an opened database (StoreError if it is not ours)."""
     app_id = conn.execute("PRAGMA application_id").fetchone()[0]
     version = conn.execute("PRAGMA user_version").fetchone()[0]
@@ -916,12 +1041,22 @@ def _prepare(conn: sqlite3.Connection, path: Path, *, fresh: bool) -> None:
             f"{path}: written by a newer empathic (store schema {version}; this version reads"
             f" up to {SCHEMA_VERSION}): upgrade empathic to open it"
         )
+    if readonly:  # nothing may be written: no WAL switch, no migration
+        if version < SCHEMA_VERSION:
+            raise StoreError(
+                f"{path}: the store is corrupt or older than this empathic (schema {version};"
+                f" this version reads {SCHEMA_VERSION})"
+            )
+        conn.execute("PRAGMA query_only = ON")
+        _check_schema(conn, path, check=check)
+        return
     mode = conn.execute("PRAGMA journal_mode = WAL").fetchone()[0]
     if str(mode).lower() != "wal":
         raise StoreError(f"{path}: cannot switch the store to WAL mode (got {mode})")
     conn.execute("PRAGMA foreign_keys = ON")
     conn.execute("PRAGMA synchronous = NORMAL")
     migrate(conn, path)
+    _check_schema(conn, path, check=check)
 
 
 def migrate(conn: sqlite3.Connection, path: Path) -> None:
@@ -947,35 +1082,207 @@ def migrate(conn: sqlite3.Connection, path: Path) -> None:
             ) from None
 
 
-def _participant(r: tuple) -> dict:
+class _Row:
+    """Checks the values of one stored row as they are read: the first bad one raises
+    ``"<store>: the store is corrupt: <table> row <id>: <what>"``."""
+
+    def __init__(self, path: Path, table: str, rid: Any) -> None:
+        self.path, self.table, self.rid = path, table, rid
+
+    def fail(self, what: str) -> StoreError:
+        return StoreError(f"{self.path}: the store is corrupt: {self.table} row {self.rid}: {what}")
+
+    def int(self, name: str, v: Any, *, lo: int | None = None, hi: int | None = None,
+            null: bool = False) -> int | None:  # fmt: skip
+        if v is None and null:
+            return None
+        if type(v) is not int:
+            raise self.fail(f"{name} {_shown(v)} is not an integer")
+        if (lo is not None and v < lo) or (hi is not None and v > hi):
+            raise self.fail(f"{name} {v} is out of range")
+        return v
+
+    def flag(self, name: str, v: Any) -> bool:
+        return bool(self.int(name, v, lo=0, hi=1))
+
+    def real(self, name: str, v: Any, *, null: bool = False) -> float | None:
+        if v is None and null:
+            return None
+        if type(v) not in (int, float):
+            raise self.fail(f"{name} {_shown(v)} is not a number")
+        if not math.isfinite(v) or abs(v) > _MAX_REAL:
+            raise self.fail(f"{name} {v!r} is not a finite number in range")
+        return float(v)
+
+    def text(self, name: str, v: Any, *, null: bool = False,
+             choices: Sequence[str] | None = None) -> str | None:  # fmt: skip
+        if v is None and null:
+            return None
+        if type(v) is not str:
+            raise self.fail(f"{name} {_shown(v)} is not UTF-8 text")
+        if choices is not None and v not in choices:
+            raise self.fail(f"{name} {v!r} is not one of {', '.join(choices)}")
+        return v
+
+    def json(self, name: str, v: Any) -> dict:
+        text = self.text(name, v)
+        try:
+            obj = json.loads(text, parse_constant=_no_constant)
+        except (ValueError, RecursionError) as e:
+            raise self.fail(f"{name} is not JSON ({e})") from None
+        if not isinstance(obj, dict):
+            raise self.fail(f"{name} is not a JSON object")
+        return obj
+
+    def blob(self, name: str, v: Any) -> bytes:
+        if type(v) is not bytes:
+            raise self.fail(f"{name} {_shown(v)} is not a blob")
+        return v
+
+
+def _shown(v: Any) -> str:
+    text = repr(bytes(v) if isinstance(v, bytes) else v)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _no_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not plain JSON")
+
+
+def _participant(path: Path, r: tuple) -> dict:
+    """A ``SELECT rowid, *`` row of participants, checked."""
+    c = _Row(path, "participants", r[0])
+    pid = c.text("pid", r[1])
+    if not PID_RE.fullmatch(pid):
+        raise c.fail(f"participant id {pid!r} is not 1-32 letters, digits, '_' or '-'")
     return {
-        "pid": r[0],
-        "consent_data": bool(r[1]),
-        "consent_video": bool(r[2]),
-        "meta": json.loads(r[3]),
-        "created": r[4],
+        "pid": pid,
+        "consent_data": c.flag("consent_data", r[2]),
+        "consent_video": c.flag("consent_video", r[3]),
+        "meta": c.json("meta", r[4]),
+        "created": c.real("created", r[5]),
     }
 
 
-def _session(r: tuple) -> dict:
+def _session(path: Path, r: tuple) -> dict:
+    c = _Row(path, "sessions", r[0])
     return {
-        "id": r[0],
-        "pid": r[1],
-        "kind": r[2],
-        "config": json.loads(r[3]),
-        "status": r[4],
-        "started": r[5],
-        "ended": r[6],
+        "id": c.int("id", r[0]),
+        "pid": c.text("pid", r[1]),
+        "kind": c.text("kind", r[2], choices=SESSION_KINDS),
+        "config": c.json("config", r[3]),
+        "status": c.text("status", r[4], choices=SESSION_STATUSES),
+        "started": c.real("started", r[5]),
+        "ended": c.real("ended", r[6], null=True),
     }
 
 
-def _episode(r: tuple) -> dict:
-    keys = ("id", "session_id", "index", "attempt", "name", "kind", "seed", "level", "skin",
-            "source", "paid", "clock_offset", "steps", "earnings", "started", "ended")  # fmt: skip
-    d = dict(zip(keys, r, strict=True))
-    d["paid"] = bool(d["paid"])
+def _episode(path: Path, r: tuple) -> dict:
+    c = _Row(path, "episodes", r[0])
+    d = {
+        "id": c.int("id", r[0]),
+        "session_id": c.int("session_id", r[1]),
+        "index": c.int("idx", r[2], lo=0),
+        "attempt": c.int("attempt", r[3], lo=1),
+        "name": c.text("name", r[4]),
+        "kind": c.text("kind", r[5], choices=EPISODE_KINDS),
+        "seed": c.int("seed", r[6], null=True),
+        "level": c.text("level", r[7]),
+        "skin": c.text("skin", r[8], null=True),
+        "source": c.text("source", r[9]),
+        "paid": c.flag("paid", r[10]),
+        "clock_offset": c.real("clock_offset", r[11], null=True),
+        "steps": c.int("steps", r[12], lo=0, null=True),
+        "earnings": c.real("earnings", r[13], null=True),
+        "started": c.real("started", r[14]),
+        "ended": c.real("ended", r[15], null=True),
+    }
     d["finished"] = d["ended"] is not None
     return d
+
+
+def _step(path: Path, episode_id: int, r: tuple) -> dict:
+    c = _Row(path, "steps", f"(episode {episode_id}, step {_shown(r[0])})")
+    return {
+        "step": c.int("step", r[0], lo=0),
+        "game_t": c.real("game_t", r[1]),
+        "action": c.text("action", r[2], null=True),
+        "reward": c.real("reward", r[3]),
+        "obj": c.text("obj", r[4], null=True),
+        "state": c.json("state", r[5]),
+    }
+
+
+def _event(path: Path, r: tuple) -> dict:
+    c = _Row(path, "events", r[0])
+    return {
+        "step": c.int("step", r[1], lo=0),
+        "game_t": c.real("game_t", r[2]),
+        "obj": c.text("obj", r[3]),
+        "reward": c.real("reward", r[4]),
+        "label": c.int("label", r[5]),
+    }
+
+
+def _offset(path: Path, r: tuple) -> dict:
+    c = _Row(path, "offsets", r[0])
+    return {
+        "wall": c.real("wall", r[1]),
+        "offset": c.real("offset", r[2]),
+        "rtt": c.real("rtt", r[3], null=True),
+        "camera_t": c.real("camera_t", r[4], null=True),
+    }
+
+
+def _ledger_row(path: Path, r: tuple) -> dict:
+    c = _Row(path, "ledger", r[0])
+    cents = c.int("cents", r[3], lo=-MAX_CENTS, hi=MAX_CENTS)
+    return {
+        "seq": c.int("seq", r[0]),
+        "key": c.text("key", r[1]),
+        "kind": c.text("kind", r[2], choices=LEDGER_KINDS),
+        "amount": cents / 100,
+        "note": c.text("note", r[4]),
+        "session_id": c.int("session_id", r[5], null=True),
+        "episode_id": c.int("episode_id", r[6], null=True),
+        "wall": c.real("wall", r[7]),
+    }
+
+
+def _frames(path: Path, rows: list[tuple]) -> tuple[np.ndarray, ...]:
+    """Checked arrays (t, success, frame or None, confidence or None, values) of frame rows
+    ``(rowid, t, success, frame, confidence, vals)``: times increase, the blob holds the 41
+    values, which are finite except NaN for a value not tracked (every one when success=0)."""
+    n = len(rows)
+    t = np.empty(n)
+    success = np.empty(n, bool)
+    frame: list[int | None] = []
+    conf: list[float | None] = []
+    vals = np.empty((n, _N_VALUES))
+    size = _N_VALUES * 8
+    last = -math.inf
+    for i, r in enumerate(rows):
+        c = _Row(path, "frames", r[0])
+        now = c.real("t", r[1])
+        if now < last:
+            raise c.fail(f"t {now!r} is before the previous frame's {last!r}")
+        t[i] = last = now
+        success[i] = c.flag("success", r[2])
+        frame.append(c.int("frame", r[3], null=True))
+        conf.append(c.real("confidence", r[4], null=True))
+        blob = c.blob("vals", r[5])
+        if len(blob) != size:
+            raise c.fail(f"vals holds {len(blob)} bytes, not {size} ({_N_VALUES} numbers)")
+        v = np.frombuffer(blob, dtype="<f8")
+        known = v[~np.isnan(v)]
+        if not (np.isfinite(known).all() and (np.abs(known) <= _MAX_REAL).all()):
+            raise c.fail("vals holds an infinite or out-of-range number")
+        if success[i] and not len(known):
+            raise c.fail("a tracked frame (success=1) with no value (all NaN)")
+        vals[i] = v
+    frames = None if n == 0 or any(x is None for x in frame) else np.array(frame, int)
+    confidence = None if n == 0 or any(x is None for x in conf) else np.array(conf, float)
+    return t, success, frames, confidence, vals
 
 
 def write_throughput(
