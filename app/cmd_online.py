@@ -64,6 +64,8 @@ class Source:
 def parse_source(text: str) -> Source:
     """``--source KIND[:ARG]`` split; checked by ``reaction.sources.parse_source`` (the
     reaction node's own rules) before the session starts."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("empty; use sim, flat, replay:FILE.csv, ... (see --help)")
     kind, sep, arg = text.partition(":")
     return Source(kind.strip().lower(), arg if sep else None)
 
@@ -324,8 +326,11 @@ def _node(args: argparse.Namespace) -> int:
     from app.live.supervisor import die_with_parent
 
     die_with_parent()  # started by `empathic online`: go when it goes, even on kill -9
+    from app.live.bus import bus_config_from_args
+
     parser = node_parser(args.node_name, Parser)
     ns = parser.parse_args(args.node_args)
+    bus_config_from_args(ns)  # the bus options are usage errors, before a node opens anything
     if args.node_name == "recorder":
         return _run_recorder(ns)
     module = node_module(args.node_name)
@@ -360,10 +365,12 @@ def _check_source(source: Source, time_scale: float) -> Path | None:
         raise SourceError(f"--source {source}: a webcam runs in real time; use --time-scale 1")
     if spec.kind == "camera":  # camera:VIDEO: an input no output may replace
         return spec.path
-    if spec.kind == "replay":  # its header and first frame, as the node will read them
+    if spec.kind == "replay":  # the whole file now: a bad row would stop the node mid-session
+        from reaction.openface import read_openface
         from reaction.sources import open_source
 
         open_source(spec, time_scale=time_scale).close()
+        read_openface(spec.path)  # OpenFaceError: "<file>, line N, column C: <what>"
         return spec.path
     return None
 
@@ -451,12 +458,7 @@ def plan_session(args: argparse.Namespace) -> Plan:
     check_output_dir(out, SESSION_FILES, inputs=inputs, force=args.force, what="session folder")
     session = args.session or _session_from_folder(out)
     port = args.port if args.port is not None else _free_port()
-    if getattr(args, "store", None) is not None:  # the store opens, the participant may record
-        from app.study.replay import check_online_store, default_online_participant
-
-        pid = args.participant or default_online_participant(args.source.kind)
-        args.participant = check_online_store(args.store, pid, args.source.kind)
-    elif getattr(args, "participant", None) is not None:
+    if getattr(args, "store", None) is None and getattr(args, "participant", None) is not None:
         raise CommandError("--participant", "only with --store")
     if args.wait_for_source and args.source.kind != "external":
         raise CommandError("--wait-for-source", "only with --source external")
@@ -496,6 +498,8 @@ def plan_session(args: argparse.Namespace) -> Plan:
             from app.study.replay import INPUTS_FILE
 
             argv += ["--record-inputs", str(out / INPUTS_FILE)]
+            if args.force:  # checked above as one of the session folder's files
+                argv.append("--force")
             ns = parser.parse_args(argv)
         node_args[name] = argv
         node_options[name] = {k: _jsonable(v) for k, v in vars(ns).items()}
@@ -505,6 +509,13 @@ def plan_session(args: argparse.Namespace) -> Plan:
             continue
         if given is not None and dest not in taken and _non_default(args, dest):
             raise CommandError(f"--{dest}", "no node of this session takes this option")
+    if getattr(args, "store", None) is not None:  # last: a store it creates is kept only now
+        from app.study.replay import check_online_store, default_online_participant
+
+        pid = args.participant or default_online_participant(args.source.kind)
+        args.participant = check_online_store(
+            args.store, pid, args.source.kind, out=out, inputs=inputs
+        )
     return Plan(out, session, port, level, node_args, node_options)
 
 
@@ -632,6 +643,7 @@ def _online(args: argparse.Namespace) -> int:
     helpers = Supervisor(log=lambda line: None, env=env)
     serve = None
     zsession = recorder = sup = None
+    completed = False  # a failed or interrupted session is stored as "aborted"
     declared: list[Any] = []
     try:
         if args.serve:  # the web viewer, supervised: it goes when the session does
@@ -711,6 +723,7 @@ def _online(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
         code = _supervise(args, plan, sup, recorder, stop, NodeSpec, NodeFailed)
+        completed = code == EXIT_OK
         if code == EXIT_OK and serve is not None and not stop():
             print(f"session over; the viewer stays at {serve['web']} until Ctrl-C", file=sys.stderr)
             while not stop():
@@ -732,7 +745,7 @@ def _online(args: argparse.Namespace) -> int:
                 recorder.close()
                 _print_summary(plan, recorder)
                 if getattr(args, "store", None) is not None:
-                    _store_session(args, plan, stop())
+                    _store_session(args, plan, stop() or not completed)
             if lsl is not None:
                 lsl.close()
                 print(lsl.summary(), file=sys.stderr)
@@ -879,20 +892,21 @@ def _run_recorder(args: argparse.Namespace) -> int:
         "options": {k: _jsonable(v) for k, v in vars(args).items() if k != "run"},
         "versions": _versions(),
     }
-    write_text(out / "config.json", json.dumps(config, indent=1) + "\n")
+    # The bus first: a session that cannot open must leave no folder behind.
+    zsession = open_session(bus)
     stop = _Stop()
     restore = stop.install()
-    recorder = SessionRecorder(
-        out,
-        args.session,
-        level=level,
-        time_scale=args.time_scale,
-        viz=SessionViz(args.session, out / "session.rrd", level=level),
-    )
-    zsession = None
+    recorder = None
     declared: list[Any] = []
     try:
-        zsession = open_session(bus)
+        write_text(out / "config.json", json.dumps(config, indent=1) + "\n")
+        recorder = SessionRecorder(
+            out,
+            args.session,
+            level=level,
+            time_scale=args.time_scale,
+            viz=SessionViz(args.session, out / "session.rrd", level=level),
+        )
         declared.append(zsession.declare_subscriber(keys.all, recorder.on_sample))
         declared.append(
             zsession.liveliness().declare_subscriber(
@@ -911,10 +925,10 @@ def _run_recorder(args: argparse.Namespace) -> int:
         for d in reversed(declared):
             with contextlib.suppress(Exception):
                 d.undeclare()
-        if zsession is not None:
-            with contextlib.suppress(Exception):
-                zsession.close()
-        recorder.close()
+        with contextlib.suppress(Exception):
+            zsession.close()
+        if recorder is not None:
+            recorder.close()
         restore()
     print(f"recorded {recorder.summary()['steps']} steps in {out}")
     return EXIT_INTERRUPTED if stop() and not recorder.ended.is_set() else EXIT_OK

@@ -24,8 +24,11 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from app.argtypes import POSITIVE_INT, SEED
+from app.argtypes import SEED, int_in
 from app.errors import EXIT_INTERRUPTED, EXIT_OK, CommandError, warn
+
+MAX_SESSION = 2**63 - 1  # SQLite's largest integer: a session number beyond it cannot exist
+SESSION_NUMBER = int_in(1, MAX_SESSION)
 
 
 def register(commands: argparse._SubParsersAction) -> None:
@@ -48,7 +51,7 @@ def register(commands: argparse._SubParsersAction) -> None:
     )
     p.add_argument("source", metavar="SOURCE", help="STORE.db#SESSION, a dataset folder, or a CSV")
     p.add_argument(
-        "--session", type=POSITIVE_INT, default=None, metavar="N", help="the store's session N"
+        "--session", type=SESSION_NUMBER, default=None, metavar="N", help="the store's session N"
     )
     p.add_argument("--participant", default=None, metavar="ID", help="a dataset: one participant")
     p.add_argument("--episode", default=None, metavar="NAME", help="a dataset: one episode")
@@ -119,8 +122,10 @@ def _split_store(source: str, session: int | None) -> tuple[Path, int] | None:
 
     path, sep, tail = source.rpartition("#")
     if sep and not Path(source).exists():
-        if not tail.isdigit() or int(tail) < 1:
-            raise CommandError(source, f"after '#' comes a session number, got {tail!r}")
+        if not tail.isascii() or not tail.isdigit() or not 1 <= int(tail) <= MAX_SESSION:
+            raise CommandError(
+                source, f"after '#' comes a session number from 1 to {MAX_SESSION}, got {tail!r}"
+            )
         if session is not None and session != int(tail):
             raise CommandError("--session", f"{session} contradicts {source}")
         return Path(path), int(tail)
@@ -175,13 +180,13 @@ def _load_store(args: argparse.Namespace, path: Path, session: int) -> tuple[lis
     if path.is_dir():
         raise CommandError(path, "is a folder, not a store")
     items: list[Any] = []
-    with Store.open(path, create=False) as store:
+    with Store.open(path, readonly=True) as store:  # read, never written: not even its WAL
         ses = store.session(session)
         for ep in store.episodes(session):
             label = f"session{session}-episode{ep['index']}"
             if ep["attempt"] > 1:
                 label += f"-attempt{ep['attempt']}"
-            messages = list(store.messages(ep["id"]))
+            messages = _messages(store, ep["id"], f"{path}#{session}")
             if messages:
                 agent = (ses.get("config") or {}).get("agent")
                 settings = rp.AgentSettings.from_dict(agent, f"{path}#{session}")
@@ -193,12 +198,43 @@ def _load_store(args: argparse.Namespace, path: Path, session: int) -> tuple[lis
     return items, [path]
 
 
+def _messages(store: Any, episode_id: int, where: str) -> list[tuple[str, bytes, float]]:
+    """An episode's agent messages, each checked: a topic the agent consumes, a BLOB payload,
+    a finite wall time (a damaged row is a ReplayError naming the store's session)."""
+    import math
+
+    from app.study import replay as rp
+
+    try:
+        rows = list(store.messages(episode_id))
+    except (TypeError, ValueError) as e:  # a payload that is not a BLOB, ...
+        if isinstance(e, CommandError) or type(e).__module__.startswith(("app.", "reaction.")):
+            raise
+        raise rp.ReplayError(f"{where}: a stored agent message is damaged ({e})") from None
+    for i, (topic, payload, wall) in enumerate(rows):
+        ok = (
+            topic in rp.TOPICS
+            and isinstance(payload, bytes)
+            and isinstance(wall, int | float)
+            and not isinstance(wall, bool)
+            and math.isfinite(wall)
+        )
+        if not ok:
+            raise rp.ReplayError(
+                f"{where}: agent message {i + 1} of episode {episode_id} is damaged (topic"
+                f" {topic!r}, a {type(payload).__name__} payload, wall {wall!r})"
+            )
+    return rows
+
+
 def run(args: argparse.Namespace) -> int:
     from app.live.agent_node import read_prior
     from app.outputs import check_output_dir
     from app.study import replay as rp
     from reaction.mapping import is_default_name, load_model
 
+    if args.no_rrd and args.out is None:
+        raise CommandError("--no-rrd", "only with --out (without it nothing is written)")
     items, inputs = _load(args)
     prior = None if args.prior is None else read_prior(args.prior)
     if args.prior not in (None, "uniform"):

@@ -97,8 +97,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         metavar="FILE",
         help="write every message the agent consumed to FILE, in the order it consumed them"
-        " (what `empathic replay` needs to reproduce the session's beliefs exactly)",
+        " (what `empathic replay` needs to reproduce the session's beliefs exactly); FILE"
+        " must be new (or --force)",
     )
+    g.add_argument("--force", action="store_true", help="replace an existing --record-inputs FILE")
 
 
 def read_prior(text: str) -> np.ndarray:
@@ -122,7 +124,7 @@ def read_prior(text: str) -> np.ndarray:
                 path, f'a prior object is {{"kind": K, "p": P}}; got keys {sorted(data)}'
             )
         kind, p = data["kind"], data.get("p")
-        if kind not in PRIOR_KINDS:
+        if not isinstance(kind, str) or kind not in PRIOR_KINDS:
             raise CommandError(path, f"prior kind {kind!r}: expected one of {list(PRIOR_KINDS)}")
         if p is not None and not _is_number(p):
             raise CommandError(path, f"prior mass p must be a number in [0, 1], got {p!r}")
@@ -144,6 +146,16 @@ def run(args: argparse.Namespace) -> int:
     from reaction.mapping import load_model  # torch: imported when the node runs
 
     # Everything that can be refused is checked before the session opens.
+    record = getattr(args, "record_inputs", None)
+    if record is not None:
+        from app.outputs import check_output
+
+        level_file = Path(args.level) if Path(args.level).suffix == ".json" else None
+        inputs = [level_file, None if args.prior == "uniform" else Path(args.prior)]
+        from reaction.mapping import is_default_name
+
+        inputs.append(None if is_default_name(args.model) else Path(args.model))
+        check_output(record, inputs=inputs, force=getattr(args, "force", False), what="input log")
     model = load_model(args.model)
     prior = read_prior(args.prior)
     learner = OnlineLearner(
@@ -170,9 +182,15 @@ def run(args: argparse.Namespace) -> int:
         return node.run()
     from app.study.replay import InputLog
 
-    node.inputs = InputLog(args.record_inputs)
+    node.inputs = InputLog(args.record_inputs, replace=getattr(args, "force", False))
     try:
         return node.run()
+    except BaseException:
+        if node.inputs.count == 0:  # the bus never opened: leave no empty log behind
+            node.inputs.close()
+            with contextlib.suppress(OSError):
+                Path(args.record_inputs).unlink()
+        raise
     finally:
         node.inputs.close()
 

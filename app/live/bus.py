@@ -17,6 +17,66 @@ from dataclasses import dataclass, field
 from typing import Any
 
 LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
+IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+"""Endpoint protocols whose address is HOST:PORT (checked here, before zenoh sees them)."""
+
+
+class BusError(ValueError):
+    """A bus option zenoh cannot use; ``str`` is ``"<option or endpoint>: <what>"``."""
+
+
+def check_endpoint(endpoint: object, option: str = "endpoint") -> str:
+    """``PROTOCOL/ADDRESS`` with, for an IP protocol, ``HOST:PORT`` (port 0-65535; ``[v6]``
+    hosts in brackets). Raises BusError naming ``option`` and the endpoint."""
+    if not isinstance(endpoint, str) or not endpoint.strip():
+        raise BusError(f"{option} {endpoint!r}: empty; expected e.g. tcp/127.0.0.1:7447")
+    where = f"{option} {endpoint}"
+    proto, sep, address = endpoint.partition("/")
+    address = address.split("?", 1)[0].split("#", 1)[0]  # zenoh's metadata and config parts
+    if not sep or not proto or not address:
+        raise BusError(f"{where}: expected PROTOCOL/ADDRESS, e.g. tcp/127.0.0.1:7447")
+    if proto not in IP_PROTOCOLS:
+        return endpoint  # unix sockets, serial ports...: zenoh's own rules
+    host, colon, port = address.rpartition(":")
+    if not colon or not host or host in ("[]",):
+        raise BusError(f"{where}: expected {proto}/HOST:PORT, e.g. {proto}/127.0.0.1:7447")
+    if not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise BusError(f"{where}: the port must be a number from 0 to 65535, got {port!r}")
+    return endpoint
+
+
+def _host_of(endpoint: str) -> tuple[str, int] | None:
+    proto, _, address = endpoint.partition("/")
+    if proto not in ("tcp", "udp"):
+        return None
+    host, _, port = address.split("?", 1)[0].split("#", 1)[0].rpartition(":")
+    return host.strip("[]"), int(port)
+
+
+def check_listen_host(endpoint: str, option: str = "--listen") -> None:
+    """Whether this machine can listen at the endpoint's host: the name resolves and a socket
+    binds to it (on any free port: the endpoint's own may be taken by the time zenoh binds).
+    Raises BusError naming the option and the endpoint."""
+    hp = _host_of(endpoint)
+    if hp is None:
+        return
+    host, _ = hp
+    kind = socket.SOCK_STREAM if endpoint.startswith("tcp/") else socket.SOCK_DGRAM
+    try:
+        infos = socket.getaddrinfo(host, 0, type=kind)
+    except (OSError, UnicodeError) as e:
+        raise BusError(f"{option} {endpoint}: unknown host {host!r} ({e})") from None
+    errors = []
+    for family, stype, proto, _, addr in infos:
+        try:
+            with socket.socket(family, stype, proto) as s:
+                s.bind((*addr[:1], 0, *addr[2:]))
+            return
+        except OSError as e:
+            errors.append(e.strerror or str(e))
+    raise BusError(
+        f"{option} {endpoint}: cannot listen on {host} here ({'; '.join(errors) or 'no address'})"
+    )
 
 
 @dataclass(frozen=True)
@@ -30,10 +90,13 @@ class BusConfig:
 
     def __post_init__(self) -> None:
         if self.mode not in ("peer", "client", "router"):
-            raise ValueError(f"--mode must be peer, client or router, got {self.mode!r}")
-        for e in (*self.listen, *self.connect):
-            if not isinstance(e, str) or "/" not in e:
-                raise ValueError(f"endpoint {e!r}: expected e.g. tcp/127.0.0.1:7447")
+            raise BusError(f"--mode: must be peer, client or router, got {self.mode!r}")
+        for e in self.listen:
+            check_endpoint(e, "--listen")
+        for e in self.connect:
+            check_endpoint(e, "--connect")
+        if self.mode == "client" and not self.connect:
+            raise BusError("--mode client: a client only connects; give --connect ENDPOINT")
 
     def to_zenoh(self) -> Any:
         import zenoh
@@ -81,11 +144,24 @@ def add_bus_options(p: argparse.ArgumentParser) -> None:
 
 
 def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
-    return BusConfig(
-        mode=args.mode,
-        listen=tuple(args.listen) if args.listen else (LOOPBACK_ANY_PORT,),
-        connect=tuple(args.connect or ()),
-    )
+    """The BusConfig of the bus options, checked before anything is written or opened: a
+    malformed endpoint, a client with nothing to connect to or a host this machine cannot
+    listen on is a CommandError naming the option (exit 2)."""
+    from app.errors import CommandError
+
+    try:
+        config = BusConfig(
+            mode=args.mode,
+            listen=tuple(args.listen) if args.listen is not None else (LOOPBACK_ANY_PORT,),
+            connect=tuple(args.connect or ()),
+        )
+        if config.mode != "client":
+            for e in config.listen:
+                check_listen_host(e)
+    except BusError as e:
+        where, _, what = str(e).partition(": ")
+        raise CommandError(where, what) from None
+    return config
 
 
 def free_loopback_port() -> int:
@@ -99,7 +175,16 @@ def open_session(config: BusConfig) -> Any:
     """An open zenoh session for ``config`` (close it, or use it as a context manager)."""
     import zenoh
 
-    return zenoh.open(config.to_zenoh())
+    from app.errors import CommandError
+
+    try:
+        return zenoh.open(config.to_zenoh())
+    except zenoh.ZError as e:
+        # zenoh's message ends in its source location: keep the first line, drop that
+        what = str(e).splitlines()[0] if str(e) else type(e).__name__
+        what = what.split(" at /", 1)[0].strip()
+        endpoints = " ".join((*config.listen, *config.connect)) or config.mode
+        raise CommandError(f"zenoh ({endpoints})", f"the session did not open: {what}") from None
 
 
 @dataclass

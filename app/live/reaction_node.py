@@ -66,10 +66,18 @@ _RETRY = 0.2  # real seconds between clock queries while the game does not answe
 _KEEP = 5  # measurements the published offset is the best of
 
 
+def _source_text(text: str) -> str:
+    """``--source``: an empty value is a mistake (an unset shell variable), not the default."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("empty; use sim, flat, replay:FILE.csv, ... (see --help)")
+    return text
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The reaction node's own options (the common ones come from the CLI)."""
     p.add_argument(
         "--source",
+        type=_source_text,
         default="sim",
         metavar="KIND[:ARG]",
         help="where frames come from: sim (default: a simulated participant reacting to the"
@@ -332,6 +340,10 @@ def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
             "--source external: frames come from another program publishing on the session's"
             f" frames key ({Keys(args.session).frames}); no reaction node runs with it"
         )
+    if args.openface_out is not None:  # OpenFace writes a folder in it: new or empty only
+        from app.outputs import check_output_dir
+
+        check_output_dir(args.openface_out, what="OpenFace output folder")
     source = open_source(
         spec,
         seed=int(getattr(args, "seed", 0) or 0),

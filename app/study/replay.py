@@ -26,6 +26,7 @@ files, the rerun recording, the real-time publisher), which the command wires.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
@@ -72,9 +73,9 @@ class InputLog:
     (the kernel holds what was written). Layout: ``EMPI``, version (uint16), then per message
     topic code (uint8), payload length (uint32), wall time (float64), the raw payload."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, *, replace: bool = False) -> None:
         self.path = Path(path)
-        self._f: BinaryIO | None = open(self.path, "wb", buffering=0)  # noqa: SIM115
+        self._f: BinaryIO | None = _open_new_log(self.path, replace)
         self._f.write(_INPUTS_HEADER.pack(INPUTS_MAGIC, INPUTS_VERSION))
         self.count = 0
 
@@ -89,6 +90,42 @@ class InputLog:
         if self._f is not None:
             self._f.close()
             self._f = None
+
+
+def _open_new_log(path: Path, replace: bool) -> BinaryIO:
+    """A growing log cannot be written atomically: it is created new instead (O_EXCL, which
+    also refuses any symlink, dangling or not, a FIFO and a device). ``replace``: an existing
+    regular file (only that) is removed first. Raises CommandError naming the file."""
+    import os
+    import stat
+
+    from app.errors import CommandError
+
+    if replace:
+        try:
+            st = path.lstat()
+        except FileNotFoundError:
+            pass
+        except OSError as e:
+            raise CommandError(path, f"cannot inspect the input log ({e.strerror})") from None
+        else:
+            if not stat.S_ISREG(st.st_mode):
+                raise CommandError(
+                    path, "the input log exists and is not a regular file; refusing to replace it"
+                )
+            path.unlink()
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
+    try:
+        fd = os.open(path, flags, 0o644)
+    except FileExistsError:
+        if path.is_symlink() or (path.exists() and not path.is_file()):
+            raise CommandError(
+                path, "the input log is a symbolic link, FIFO or device; refusing to write it"
+            ) from None
+        raise CommandError(path, "the input log exists; use --force to replace it") from None
+    except OSError as e:
+        raise CommandError(path, f"cannot create the input log ({e.strerror})") from None
+    return os.fdopen(fd, "wb", buffering=0)
 
 
 def read_input_log(path: str | Path) -> list[tuple[str, bytes, float]]:
@@ -407,15 +444,47 @@ class AgentSettings:
         if not isinstance(d, dict):
             raise ReplayError(f"{source}: the agent's settings must be an object")
         known = {f for f in cls.__dataclass_fields__}
+        kw = {k: v for k, v in d.items() if k in known}
         try:
-            kw = {k: v for k, v in d.items() if k in known}
-            if kw.get("prior") is not None:
-                kw["prior"] = tuple(float(p) for p in kw["prior"])
+            kw = _checked_settings(kw)
             s = cls(**kw)
             check_anchors(s.anchors)
         except (TypeError, ValueError) as e:
             raise ReplayError(f"{source}: the agent's settings: {e}") from None
         return s
+
+
+MAX_SEED = 2**63 - 1
+
+
+def _checked_settings(kw: dict[str, Any]) -> dict[str, Any]:
+    """Every field of AgentSettings as the live agent would have accepted it (a stored
+    session's config is data: damage or a hand edit must not reach the learner)."""
+    from belief import N_HYPOTHESES, check_distribution
+
+    def number(x: Any) -> bool:
+        return not isinstance(x, bool) and isinstance(x, int | float) and math.isfinite(x)
+
+    out = dict(kw)
+    for name in ("model", "level", "anchors"):
+        if name in out and (not isinstance(out[name], str) or not out[name].strip()):
+            raise ValueError(f"{name} must be a non-empty text, got {out[name]!r}")
+    if "policy" in out and out["policy"] not in ("map", "thompson"):
+        raise ValueError(f"policy must be 'map' or 'thompson', got {out['policy']!r}")
+    if out.get("prior") is not None:
+        prior = out["prior"]
+        if not isinstance(prior, list | tuple) or len(prior) != N_HYPOTHESES:
+            raise ValueError(f"prior must be a list of {N_HYPOTHESES} probabilities")
+        if not all(number(p) for p in prior):
+            raise ValueError(f"prior must hold finite numbers, got {list(prior)!r}")
+        out["prior"] = tuple(float(p) for p in check_distribution(prior, N_HYPOTHESES, "prior"))
+    if "seed" in out and out["seed"] is not None:
+        seed = out["seed"]
+        if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
+            raise ValueError(f"seed must be an integer from 0 to {MAX_SEED}, got {seed!r}")
+    if "weight" in out and (not number(out["weight"]) or out["weight"] < 0):
+        raise ValueError(f"weight must be a finite number >= 0, got {out['weight']!r}")
+    return out
 
 
 def replay_agent(
@@ -914,29 +983,57 @@ def default_online_participant(source_kind: str) -> str | None:
     return "sim" if source_kind in SIMULATED_SOURCES else None
 
 
-def check_online_store(path: Path, pid: str | None, source_kind: str) -> str:
-    """Before an online session with ``--store``: the store opens (or is created) and the
-    participant may be recorded. A participant not in the store is registered only for a
-    simulated source (nobody's face); a real one must have consented first (``empathic
-    collect``). Returns the participant id; raises StoreError/CommandError."""
+def check_online_store(
+    path: Path,
+    pid: str | None,
+    source_kind: str,
+    *,
+    out: Path | None = None,
+    inputs: Iterable[Path | None] = (),
+) -> str:
+    """Before an online session with ``--store``: the store is a file of its own (not a
+    symlink, not inside the session folder ``out``, not an input), it opens (or is created)
+    and reads back whole, and the participant may be recorded. A participant not in the
+    store is registered only for a simulated source (nobody's face); a real one must have
+    consented first (``empathic collect``). A store this check created and then refused is
+    removed again. Returns the participant id; raises StoreError/CommandError."""
+
     from app.errors import CommandError
     from app.study.store import Store, check_pid
 
     if pid is None:
         raise CommandError("--participant", f"--source {source_kind} films a person: name them")
     check_pid(pid, "--participant")
-    with Store.open(path) as store:
-        p = store.participant(pid)
-        if p is None and source_kind not in SIMULATED_SOURCES:
-            raise CommandError(
-                path, f"participant {pid!r} is not in the store: record their consent first"
-            )
-        if p is not None and not p["consent_data"]:
-            raise CommandError(path, f"participant {pid!r} has not consented to data use")
-        if p is None:
-            store.add_participant(
-                pid, consent_data=True, consent_video=False, meta={"simulated": True}
-            )
+    p = Path(path)
+    if p.is_symlink():
+        raise CommandError(p, "the store is a symbolic link; refusing to write through it")
+    if out is not None and p.resolve().is_relative_to(Path(out).resolve()):
+        raise CommandError(p, f"the store lies inside the session folder {out}; choose another")
+    for src in inputs:
+        if src is not None and p.resolve() == Path(src).resolve():
+            raise CommandError(p, f"the store is also an input ({src}); choose another path")
+    created = not p.exists()
+    # The whole file is read once now (damage found before the session, not after it), with
+    # the store's own check where it has one.
+    try:
+        with Store.open(p, check=True) as store:
+            participant = store.participant(pid)
+            if participant is None and source_kind not in SIMULATED_SOURCES:
+                raise CommandError(
+                    p, f"participant {pid!r} is not in the store: record their consent first"
+                )
+            if participant is not None and not participant["consent_data"]:
+                raise CommandError(p, f"participant {pid!r} has not consented to data use")
+            if participant is None:
+                store.add_participant(
+                    pid, consent_data=True, consent_video=False, meta={"simulated": True}
+                )
+    except BaseException:
+        if created:  # ours: leave nothing behind
+            for extra in ("", "-wal", "-shm", "-journal"):
+                with contextlib.suppress(OSError):
+                    Path(f"{p}{extra}").unlink()
+        raise
     return pid
 
 
