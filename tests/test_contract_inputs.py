@@ -42,6 +42,17 @@ def _folder(name: str) -> Make:
     return make
 
 
+def _fifo(name: str) -> Make:
+    """A named pipe: reading it would block for ever, so it must be refused unread."""
+
+    def make(d: Path) -> Path:
+        p = d / name
+        os.mkfifo(p)
+        return p
+
+    return make
+
+
 def _zip(name: str, members: dict[str, bytes]) -> Make:
     def make(d: Path) -> Path:
         p = d / name
@@ -68,6 +79,8 @@ JSON_FILES: dict[str, Make] = {
     "NaN literal": _write("x.json", b'{"a": NaN}'),
     "a list, not an object": _write("x.json", b"[1, 2, 3]"),
     "wrong types": _write("x.json", json.dumps({"k": "five", "hidden": ["a"], "lr": []}).encode()),
+    "a key twice": _write("x.json", b'{"k": 1, "k": 2}'),
+    "a FIFO": _fifo("x.json"),
 }
 
 VIDEO_FILES: dict[str, Make] = {
@@ -77,6 +90,7 @@ VIDEO_FILES: dict[str, Make] = {
     "binary garbage": _write("x.mp4", GARBAGE),
     "text": _write("x.mp4", b"hello\n"),
     "a JSON file": _write("x.mp4", b'{"not": "a video"}'),
+    "a FIFO": _fifo("x.mp4"),
 }
 
 
@@ -102,6 +116,7 @@ STORE_FILES: dict[str, Make] = {
     "a newer schema": _sqlite(
         "s.db", "PRAGMA application_id = 1162694740; PRAGMA user_version = 999;"
     ),
+    "a FIFO": _fifo("s.db"),
 }
 
 CSV_FILES: dict[str, Make] = {
@@ -112,6 +127,7 @@ CSV_FILES: dict[str, Make] = {
     "binary garbage": _write("x.csv", GARBAGE),
     "header only, wrong columns": _write("x.csv", b"a,b,c\n1,2,3\n"),
     "a JSON file": _write("x.csv", b'{"not": "a csv"}'),
+    "a FIFO": _fifo("x.csv"),
 }
 
 MODEL_FILES: dict[str, Make] = {
@@ -122,6 +138,7 @@ MODEL_FILES: dict[str, Make] = {
     "text": _write("m.pt", b"hello\n"),
     "a zip, not torch": _zip("m.pt", {"a.txt": b"hello"}),
     "a zip bomb": _zip("m.pt", {"archive/data.pkl": b"\0" * 50_000_000}),
+    "a FIFO": _fifo("m.pt"),
 }
 
 RECORD_FILES: dict[str, Make] = {
@@ -131,6 +148,7 @@ RECORD_FILES: dict[str, Make] = {
     "not utf-8": _write("x.record", b"\xff\xfe\xfa\n"),
     "binary garbage": _write("x.record", GARBAGE),
     "deeply nested": _write("x.record", DEEP),
+    "a FIFO": _fifo("x.record"),
 }
 
 
@@ -144,10 +162,17 @@ def _dataset_roots() -> dict[str, Make]:
 
         return make
 
+    def with_fifo_index(d: Path) -> Path:
+        root = d / "ds"
+        root.mkdir()
+        os.mkfifo(root / "dataset.json")
+        return root
+
     return {
         "missing": _missing("ds"),
         "a file": _write("ds", b"not a folder"),
         "empty folder": _folder("ds"),
+        "index a FIFO": with_fifo_index,
         "index not utf-8": with_index(NOT_UTF8),
         "index deeply nested": with_index(DEEP),
         "index garbage": with_index(GARBAGE),
@@ -255,6 +280,7 @@ PARAMS = [
 ]
 
 
+@pytest.mark.timeout(120)  # a FIFO read by mistake blocks: fail, don't wait
 @pytest.mark.parametrize(("argv", "make"), PARAMS)
 def test_no_hostile_input_crashes_a_command(argv, make, tmp_path, tiny_dataset, cli):
     hostile_dir = tmp_path / "hostile"
