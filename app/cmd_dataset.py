@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from app.argtypes import POSITIVE_INT, SEED
+from app.argtypes import POSITIVE_INT, SEED, int_in
 from app.errors import EXIT_OK, EXIT_VERDICT, CommandError
 
 CHECK_EPILOG = (
@@ -36,13 +36,13 @@ def register(commands: argparse._SubParsersAction) -> None:
                f" Packaged populations: {packaged} (docs/dataset.md, 'Populations').",
     )  # fmt: skip
     sim.add_argument("out", type=Path, metavar="OUT", help="folder to create (absent or empty)")
-    sim.add_argument("--participants", type=POSITIVE_INT, default=17)
+    sim.add_argument("--participants", type=int_in(1, 10_000), default=17)
     sim.add_argument(
         "--episodes", type=POSITIVE_INT, default=3, help="episodes per participant (<= --pool)"
     )
     sim.add_argument(
         "--pool",
-        type=POSITIVE_INT,
+        type=int_in(1, 10_000),
         default=6,
         help="distinct recorded episodes participants' episodes are drawn from"
         " (the study showed 3 of 6)",

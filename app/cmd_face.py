@@ -10,7 +10,7 @@ import sys
 import time
 from pathlib import Path
 
-from app.argtypes import POSITIVE_INT
+from app.argtypes import POSITIVE_INT, int_in
 from app.errors import CommandError
 from app.outputs import check_output, check_output_dir, sidecar, write_bytes, write_text
 
@@ -42,7 +42,11 @@ def register(commands: argparse._SubParsersAction) -> None:
     )  # fmt: skip
     ext.add_argument("video", type=Path, nargs="?", metavar="VIDEO", help="a video file")
     ext.add_argument(
-        "--camera", type=int, default=None, metavar="N", help="read webcam N instead of VIDEO"
+        "--camera",
+        type=int_in(0, 10_000),  # OpenCV fails inside on indices past a C int
+        default=None,
+        metavar="N",
+        help="read webcam N instead of VIDEO",
     )
     ext.add_argument(
         "--out", type=Path, required=True, metavar="OUT.csv", help="the OpenFace CSV to write"

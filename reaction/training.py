@@ -114,14 +114,22 @@ def load_episodes(
     """Features of every episode (window sizes can change later without recomputing)."""
     out = {}
     refs = dataset.episodes()
+    if not refs:
+        raise DatasetError(f"{dataset.root}: no episodes (the dataset lists no participant)")
     for ref in progress(refs) if progress else refs:
         ann = ref.annotations()
         values = None if ann is None else np.asarray(ann[1], dtype=np.float64)
         if values is not None and not np.isfinite(values).all():
             # a NaN target makes the auxiliary loss NaN and the whole model with it
             raise DatasetError(f"{ref.annotations_path}: non-finite values (NaN or infinity)")
+        frames = ref.frames()
+        if values is not None and len(values) != len(frames):
+            raise DatasetError(
+                f"{ref.annotations_path}: {len(values)} rows, but frames.csv has {len(frames)}"
+                " frames (one annotation row per frame)"
+            )
         out[(ref.participant, ref.name)] = EpisodeData(
-            (ref.participant, ref.name), extract(ref.frames(), config), ref.timeline(),
+            (ref.participant, ref.name), extract(frames, config), ref.timeline(),
             values, str(ref.path),
         )  # fmt: skip
     return out

@@ -4,6 +4,7 @@ rules. Each is a known error (exit 2, naming the file) that writes nothing."""
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import sqlite3
@@ -248,3 +249,36 @@ def test_search_resumes_an_existing_storage_outside_its_folder(cli, tmp_path, sm
     assert code == 0, err
     assert "1 trials" in out
     assert (tmp_path / "out" / "best_params.json").is_file()
+
+
+def _drop_last_annotation(ds: Path) -> Path:
+    ann = ds / "P01" / "episode_1" / "annotations.csv"
+    ann.write_text("".join(ann.read_text().splitlines(keepends=True)[:-1]))
+    return ann
+
+
+def _no_participants(ds: Path) -> Path:
+    index = ds / "dataset.json"
+    info = json.loads(index.read_text())
+    info["participants"] = []
+    index.write_text(json.dumps(info))
+    return ds
+
+
+@pytest.mark.parametrize(
+    ("damage", "message"),
+    [
+        (_drop_last_annotation, "rows, but frames.csv has"),
+        (_no_participants, "no episodes"),
+    ],
+)
+def test_train_names_a_dataset_it_cannot_use(damage, message, tiny_dataset, tmp_path, cli):
+    import shutil
+
+    ds = tmp_path / "ds"
+    shutil.copytree(tiny_dataset, ds)
+    named = damage(ds)
+    code, _, err = cli("train", ds, "--out", tmp_path / "m.pt", "--max-epochs", "1")
+    assert code == 2 and "internal error" not in err, err
+    assert f"empathic: error: {named}" in err and message in err, err
+    assert not (tmp_path / "m.pt").exists()

@@ -894,6 +894,11 @@ class Store:
                         "SELECT kind, cents FROM ledger WHERE pid = ? AND key = ?", (pid, key)
                     ).fetchone()
                     if old is not None:
+                        if not isinstance(old[1], int) or isinstance(old[1], bool):
+                            raise StoreError(
+                                f"{self.path}: the store is corrupt: ledger key {key!r} of"
+                                f" {pid!r}: cents {old[1]!r} is not a whole number"
+                            )
                         if (old[0], old[1]) != (kind, cents):
                             raise StoreError(
                                 f"{self.path}: ledger key {key!r} of {pid!r} already holds"
