@@ -256,14 +256,7 @@ def _resume_config(args: argparse.Namespace, fresh: Any, stored: dict, sid: int)
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.live.signals import install_stop_signals
-    from app.study.collect import (
-        CollectError,
-        Collector,
-        Interrupted,
-        check_survey,
-        participant_seed,
-    )
+    from app.study.collect import CollectError, check_survey, participant_seed
     from app.study.store import Store, check_pid
     from reaction.sources import open_source, parse_source
     from robotaxi.level import load_level
@@ -340,21 +333,10 @@ def run(args: argparse.Namespace) -> int:
                     f"{pid!r} already completed a session in"
                     " the store (each participant takes part once)",
                 )
-        _check_records(cfg)
-        return _session(
-            args,
-            cfg,
-            store,
-            sid if args.resume else None,
-            source,
-            level,
-            survey,
-            lsl_module,
-            participant_seed,
-            install_stop_signals,
-            Collector,
-            Interrupted,
-        )
+        if args.resume:
+            _check_records(cfg)  # the stored configuration's records (checked above otherwise)
+        return _session(args, cfg, store, sid if args.resume else None, source, level, survey,
+                        lsl_module)  # fmt: skip
     finally:
         try:
             source.close()
@@ -380,22 +362,11 @@ def _lsl() -> Any:
     return lsl
 
 
-def _session(
-    args,
-    cfg,
-    store,
-    sid,
-    source,
-    level,
-    survey,
-    lsl_module,
-    participant_seed,
-    install_stop_signals,
-    Collector,
-    Interrupted,
-) -> int:
+def _session(args, cfg, store, sid, source, level, survey, lsl_module) -> int:
     from tqdm import tqdm
 
+    from app.live.signals import install_stop_signals
+    from app.study.collect import Collector, Interrupted, participant_seed
     from app.study.screens import PygameUI, ScriptedAnswers
     from robotaxi.agents import PlannerAgent
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -60,6 +61,73 @@ class SimulationError(ValueError):
     """A simulation setting that cannot make a dataset (names the setting)."""
 
 
+@dataclass(frozen=True)
+class SimulatedEpisode:
+    """One episode a simulated participant watched: the ``index``-th of theirs, the pool's
+    ``pool_index``-th behaviour episode, its timeline and what their face did."""
+
+    index: int
+    pool_index: int
+    clock_offset: float
+    timeline: Any  # reaction.timeline.Timeline
+    session: Any  # reaction.simulator's watch result: frames and annotations
+
+
+@dataclass(frozen=True)
+class SimulatedPerson:
+    """A simulated participant and the episodes they watch. ``episodes`` draws as it is
+    iterated: consume it whole, in order, before the next person (the draws are shared)."""
+
+    pid: str
+    seed: int
+    participant: SimulatedParticipant
+    watched: list[int]
+    episodes: Iterator[SimulatedEpisode]
+
+
+@dataclass(frozen=True)
+class SimulationDraws:
+    """Everything a simulated stage-1 study draws from its seed, in the order it is drawn."""
+
+    pool_seeds: list[int]
+    pool: list[Any]  # robotaxi.episode.Episode, the behaviour episodes
+    level: Any  # robotaxi.level.Level
+    people: Iterator[SimulatedPerson]
+
+
+def simulation_draws(config: SimulationConfig, model: ReactionModel) -> SimulationDraws:
+    """The draws of a simulated study, for every writer of one (a dataset folder, a study
+    store): one ``SeedSequence(config.seed)`` spawned into the behaviour pool's episodes, the
+    participants and the draws of who watches what when, so the same seed gives the same
+    study wherever it is written."""
+    pool_seq, people_seq, draw_seq = np.random.SeedSequence(config.seed).spawn(3)
+    level = load_level(config.level)
+    env, agent = RobotaxiEnv(level), MixedAgent(level)
+    pool_seeds = [int(s.generate_state(1)[0]) for s in pool_seq.spawn(config.pool)]
+    pool = [rollout(env, agent, seed=s) for s in pool_seeds]
+    draw = np.random.default_rng(draw_seq)
+    person_seeds = [int(s.generate_state(1)[0]) for s in people_seq.spawn(config.participants)]
+
+    def episodes(person: SimulatedParticipant, watched: list[int]) -> Iterator[SimulatedEpisode]:
+        for j, i in enumerate(watched):
+            offset = float(np.round(draw.uniform(*config.clock_offset), 3))
+            timeline = episode_timeline(
+                pool[i], config.step_period, config.pickup_period, clock_offset=offset,
+                jitter=config.timing_jitter, seed=int(draw.integers(2**31)),
+            )  # fmt: skip
+            timeline.info.update(pool_index=i, pool_seed=pool_seeds[i])
+            yield SimulatedEpisode(j, i, offset, timeline, person.watch(timeline, seed=j))
+
+    def people() -> Iterator[SimulatedPerson]:
+        for k, pseed in enumerate(person_seeds):
+            pid = f"P{k + 1:02d}"
+            person = SimulatedParticipant(model, seed=pseed, participant_id=pid)
+            watched = [int(i) for i in draw.choice(config.pool, config.episodes, replace=False)]
+            yield SimulatedPerson(pid, pseed, person, watched, episodes(person, watched))
+
+    return SimulationDraws(pool_seeds, pool, level, people())
+
+
 def simulate_dataset(
     out,
     config: SimulationConfig,
@@ -79,54 +147,36 @@ def simulate_dataset(
     if population is None:
         default = model == ReactionModel()
         population = {"name": "default" if default else None, "file": None, "packaged": default}
-    seeds = np.random.SeedSequence(config.seed)
-    pool_seq, people_seq, draw_seq = seeds.spawn(3)
-    level = load_level(config.level)
-    env, agent = RobotaxiEnv(level), MixedAgent(level)
-    pool_seeds = [int(s.generate_state(1)[0]) for s in pool_seq.spawn(config.pool)]
-    pool = [rollout(env, agent, seed=s) for s in pool_seeds]
-
+    draws = simulation_draws(config, model)
     writer = DatasetWriter(out, {
         "name": f"simulated stage-1 dataset (seed {config.seed})",
         "simulated": True,
         "generator": {"tool": "empathic simulate-dataset", "config": asdict(config),
                       "population": population, "reaction_model": model.to_dict(),
-                      "pool_seeds": pool_seeds},
+                      "pool_seeds": draws.pool_seeds},
     }, overwrite=overwrite)  # fmt: skip
-    draw = np.random.default_rng(draw_seq)
-    person_seeds = [int(s.generate_state(1)[0]) for s in people_seq.spawn(config.participants)]
     total = config.participants * config.episodes
     bar = tqdm(total=total, desc="simulating", unit="episode", disable=not progress)
     events = 0
-    for k, pseed in enumerate(person_seeds):
-        pid = f"P{k + 1:02d}"
-        person = SimulatedParticipant(model, seed=pseed, participant_id=pid)
-        watched = [int(i) for i in draw.choice(config.pool, config.episodes, replace=False)]
+    for person in draws.people:
         writer.add_participant(
-            pid,
+            person.pid,
             {
                 "simulated": True,
                 "survey": None,
-                "watched_pool": watched,
-                "reaction_params": person.params.to_dict(),
+                "watched_pool": person.watched,
+                "reaction_params": person.participant.params.to_dict(),
             },
         )
-        for j, i in enumerate(watched):
-            offset = float(np.round(draw.uniform(*config.clock_offset), 3))
-            timeline = episode_timeline(
-                pool[i], config.step_period, config.pickup_period, clock_offset=offset,
-                jitter=config.timing_jitter, seed=int(draw.integers(2**31)),
-            )  # fmt: skip
-            timeline.info.update(pool_index=i, pool_seed=pool_seeds[i])
-            session = person.watch(timeline, seed=j)
+        for w in person.episodes:
             writer.add_episode(
-                pid,
-                f"episode_{j + 1}",
-                session.frames,
-                timeline,
-                (ANNOTATIONS, session.annotations),
+                person.pid,
+                f"episode_{w.index + 1}",
+                w.session.frames,
+                w.timeline,
+                (ANNOTATIONS, w.session.annotations),
             )
-            events += len(timeline.events())
+            events += len(w.timeline.events())
             bar.update()
     bar.close()
     writer.close()

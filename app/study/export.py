@@ -272,50 +272,34 @@ def simulate_into_store(store: Store, config: Any, model: Any = None) -> list[in
     what ``app.stage1.simulate_dataset(config, model)`` draws: the same participants watch
     the same episodes with the same timelines and frames (annotations are not stored). Each
     participant gets one finished session with its ledger. Returns the session ids."""
-    import numpy as np
-
-    from app.stage1 import SimulationConfig
+    from app.stage1 import SimulationConfig, simulation_draws
     from app.study.payout import ROBOTAXI, episode_entries, start_entry
-    from app.timelines import episode_timeline
-    from reaction.simulator import ReactionModel, SimulatedParticipant
-    from robotaxi.agents import MixedAgent
-    from robotaxi.env import RobotaxiEnv
-    from robotaxi.episode import rollout
-    from robotaxi.level import load_level
+    from reaction.simulator import ReactionModel
 
     assert isinstance(config, SimulationConfig)
-    model = model or ReactionModel()
-    seeds = np.random.SeedSequence(config.seed)
-    pool_seq, people_seq, draw_seq = seeds.spawn(3)
-    level = load_level(config.level)
-    env, agent = RobotaxiEnv(level), MixedAgent(level)
-    pool_seeds = [int(s.generate_state(1)[0]) for s in pool_seq.spawn(config.pool)]
-    pool = [rollout(env, agent, seed=s) for s in pool_seeds]
-    draw = np.random.default_rng(draw_seq)
-    person_seeds = [int(s.generate_state(1)[0]) for s in people_seq.spawn(config.participants)]
+    draws = simulation_draws(config, model or ReactionModel())
     sessions = []
-    for k, pseed in enumerate(person_seeds):
-        pid = f"P{k + 1:02d}"
-        person = SimulatedParticipant(model, seed=pseed, participant_id=pid)
-        watched = [int(i) for i in draw.choice(config.pool, config.episodes, replace=False)]
+    for k, person in enumerate(draws.people):
+        pid = person.pid
         store.add_participant(pid, consent_data=True, consent_video=False,
-                              meta={"simulated": True, "seed": pseed})  # fmt: skip
+                              meta={"simulated": True, "seed": person.seed})  # fmt: skip
         sid = store.start_session(pid, "collect", {"simulated": asdict(config)})
         sessions.append(sid)
         store.ledger_append(
             pid, **_entry(start_entry(ROBOTAXI, f"sim/{sid}/start")), session_id=sid
         )
-        for j, i in enumerate(watched):
-            offset = float(np.round(draw.uniform(*config.clock_offset), 3))
-            timeline = episode_timeline(
-                pool[i], config.step_period, config.pickup_period, clock_offset=offset,
-                jitter=config.timing_jitter, seed=int(draw.integers(2**31)),
-            )  # fmt: skip
-            session = person.watch(timeline, seed=j)
-            ep = pool[i]
+        for w in person.episodes:
+            j, i, offset, timeline, session = (
+                w.index,
+                w.pool_index,
+                w.clock_offset,
+                w.timeline,
+                w.session,
+            )
+            ep = draws.pool[i]
             eid = store.start_episode(
-                sid, j + 1, name=f"pool_{i}", kind="mixed", seed=pool_seeds[i],
-                level=level.name, skin="amber", source="simulated", clock_offset=offset,
+                sid, j + 1, name=f"pool_{i}", kind="mixed", seed=draws.pool_seeds[i],
+                level=draws.level.name, skin="amber", source="simulated", clock_offset=offset,
             )  # fmt: skip
             store.add_offset(eid, offset, 0.0, None)
             store.add_frames(eid, session.frames)
