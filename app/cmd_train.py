@@ -14,7 +14,6 @@ import argparse
 import contextlib
 import json
 import math
-import reprlib
 import sqlite3
 import tempfile
 from dataclasses import replace
@@ -714,43 +713,6 @@ def _record_error(what: str, source: Any = None) -> ValueError:
     return SplitError(f"{source}: {what}") if source is not None else BaselineSplitError(what)
 
 
-def _shown(value: Any) -> str:
-    return f"{type(value).__name__} {reprlib.repr(value)}"
-
-
-def _split_record(meta: dict[str, Any], source: Any = None) -> dict[str, Any]:
-    """The model's ``split`` record ({} when it records none)."""
-    parts = meta.get("split")
-    if parts is None:
-        return {}
-    if not isinstance(parts, dict):
-        raise _record_error(f"'split' is {_shown(parts)}, not an object", source)
-    return parts
-
-
-def _dataset_record(meta: dict[str, Any], source: Any = None) -> dict[str, Any]:
-    """The model's ``dataset`` record ({} when it records none), its fingerprints checked."""
-    ds = meta.get("dataset")
-    if ds is None:
-        return {}
-    if not isinstance(ds, dict):
-        raise _record_error(f"'dataset' is {_shown(ds)}, not an object", source)
-    fp = ds.get("fingerprint")
-    if fp is not None and not isinstance(fp, str):
-        raise _record_error(f"'dataset'.'fingerprint' is {_shown(fp)}, not a string", source)
-    prints = ds.get("participant_fingerprints")
-    if prints is not None and not (
-        isinstance(prints, dict)
-        and all(isinstance(k, str) and isinstance(v, str) for k, v in prints.items())
-    ):
-        raise _record_error(
-            f"'dataset'.'participant_fingerprints' is {_shown(prints)}, not a map of"
-            " participant ids to fingerprints",
-            source,
-        )
-    return ds
-
-
 SQLITE_MAGIC = b"SQLite format 3\x00"
 OPTUNA_TABLES = {"studies", "version_info"}  # an Optuna storage has these
 
@@ -805,36 +767,21 @@ def _check_storage(storage: str, args: argparse.Namespace, explicit: bool) -> No
         )
 
 
-def _trained_episodes(meta: dict[str, Any], source: Any = None) -> dict[str, set[str]]:
+def _trained_episodes(meta: dict[str, Any]) -> dict[str, set[str]]:
     """participant -> the episodes the model's final training read (trained or early-stopped).
-    A malformed record is an error: skipping a row would let its episode be scored."""
+    The record's shape was checked when the model was loaded (``metadata_problem``)."""
     out: dict[str, set[str]] = {}
-    parts = _split_record(meta, source)
+    parts = meta.get("split", {})
     for key in ("train", "test"):
-        rows = parts.get(key)
-        if rows is None:
-            continue
-        if not isinstance(rows, list | tuple):
-            raise _record_error(f"'split'.'{key}' is {_shown(rows)}, not a list of parts", source)
-        for row in rows:
-            if not (
-                isinstance(row, list | tuple)
-                and len(row) >= 2
-                and isinstance(row[0], str)
-                and isinstance(row[1], str)
-            ):
-                raise _record_error(
-                    f"'split'.'{key}' holds {_shown(row)}, not [participant, episode, half]",
-                    source,
-                )
+        for row in parts.get(key, []):
             out.setdefault(row[0], set()).add(row[1])
     return out
 
 
 def model_split(meta: dict[str, Any], source: Any = None):
     """The split a model was trained with (its ``split_file``, or for models made before split
-    files existed, its recorded holdout and seed); None when it records none. A record that
-    is there but cannot be read is an error (see :func:`_record_error`), never None."""
+    files existed, its recorded holdout and seed); None when it records none. A split file
+    that is there but cannot be read is an error (see :func:`_record_error`), never None."""
     from reaction.split import Split, SplitError
 
     if meta.get("split_file") is not None:
@@ -842,32 +789,19 @@ def model_split(meta: dict[str, Any], source: Any = None):
             return Split.from_dict(meta["split_file"], "'split_file'")
         except SplitError as e:
             raise _record_error(str(e), source) from None
-    holdout = _split_record(meta, source).get("holdout")
+    holdout = meta.get("split", {}).get("holdout")
     if holdout is None:
         return None
-    if not (
-        isinstance(holdout, dict)
-        and all(isinstance(k, str) and isinstance(v, str) for k, v in holdout.items())
-    ):
-        raise _record_error(
-            f"'split'.'holdout' is {_shown(holdout)}, not a map of participant ids to episodes",
-            source,
-        )
-    seed = meta.get("split_seed")
-    seed = 0 if seed is None else seed  # the seed of the first models' splits
-    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
-        raise _record_error(f"'split_seed' is {_shown(seed)}, not a non-negative integer", source)
-    return Split(seed, dict(holdout), _dataset_record(meta, source).get("fingerprint"))
+    seed = meta.get("split_seed", 0)  # the seed of the first models' splits
+    return Split(seed, dict(holdout), meta.get("dataset", {}).get("fingerprint"))
 
 
-def _same_participants(
-    meta: dict[str, Any], dataset: Any, participants: Any, source: Any = None
-) -> set[str]:
+def _same_participants(meta: dict[str, Any], dataset: Any, participants: Any) -> set[str]:
     """The participants of ``dataset`` whose data is the model's own training data: the same
     participant fingerprint, or (for models that record only one) the same dataset's."""
     from reaction.split import dataset_fingerprints
 
-    ds = _dataset_record(meta, source)
+    ds = meta.get("dataset", {})
     fingerprint, prints = dataset_fingerprints(dataset)
     trained_prints = ds.get("participant_fingerprints")
     if trained_prints is not None:
@@ -881,10 +815,9 @@ def trained_episodes(model: Any, dataset: Any) -> set[tuple[str, str]]:
     """(participant, episode) of ``dataset`` that the model trained or early-stopped on:
     scoring them would flatter it."""
     meta = model.metadata if isinstance(model.metadata, dict) else {}
-    source = getattr(model, "source", None)  # the model file, to name it in an error
     pids = [p.id for p in dataset.participants]
-    same = _same_participants(meta, dataset, pids, source)
-    trained = _trained_episodes(meta, source)
+    same = _same_participants(meta, dataset, pids)
+    trained = _trained_episodes(meta)
     return {(p, e) for p, eps in trained.items() if p in same for e in eps}
 
 

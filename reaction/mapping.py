@@ -373,6 +373,15 @@ def metadata_problem(meta: dict[str, Any]) -> str | None:
         isinstance(k, str) and isinstance(v, str) for k, v in holdout.items()
     ):
         return "'split'.'holdout' is not an object of participant -> episode names"
+    dataset = meta.get("dataset", {})
+    if dataset.get("fingerprint") is not None and not isinstance(dataset["fingerprint"], str):
+        return "'dataset'.'fingerprint' is not a string"
+    prints = dataset.get("participant_fingerprints")
+    if prints is not None and not (
+        isinstance(prints, dict)
+        and all(isinstance(k, str) and isinstance(v, str) for k, v in prints.items())
+    ):
+        return "'dataset'.'participant_fingerprints' is not a map of participant ids to prints"
     return None
 
 

@@ -97,23 +97,13 @@ def _open_new_log(path: Path, replace: bool) -> BinaryIO:
     also refuses any symlink, dangling or not, a FIFO and a device). ``replace``: an existing
     regular file (only that) is removed first. Raises CommandError naming the file."""
     import os
-    import stat
 
     from app.errors import CommandError
+    from app.outputs import check_output
 
     if replace:
-        try:
-            st = path.lstat()
-        except FileNotFoundError:
-            pass
-        except OSError as e:
-            raise CommandError(path, f"cannot inspect the input log ({e.strerror})") from None
-        else:
-            if not stat.S_ISREG(st.st_mode):
-                raise CommandError(
-                    path, "the input log exists and is not a regular file; refusing to replace it"
-                )
-            path.unlink()
+        check_output(path, force=True, what="input log")  # a regular file, if anything
+        path.unlink(missing_ok=True)
     flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
     try:
         fd = os.open(path, flags, 0o644)
