@@ -20,6 +20,8 @@ from app.errors import CommandError
 from app.outputs import atomic_output, check_input, check_output, open_input, sidecar, write_text
 
 ZIP_MAGIC = b"PK\x03\x04"  # torch.save's format: a model file, not a JSON config
+# torch's legacy format (before 1.6) opens with a pickle of its magic number, 0x1950A86A20F9469CFC6C
+LEGACY_TORCH_MAGIC = b"\x80\x02\x8a\nl\xfc\x9cF\xf9 j\xa8P\x19"
 
 
 def register(commands: argparse._SubParsersAction) -> None:
@@ -63,7 +65,8 @@ def feature_config(path: Path | None):
     is_model = os.fspath(path) == "default"  # the packaged model's name (reaction.mapping)
     if not is_model:
         with open_input(path, "feature config") as f:  # a FIFO would block this read
-            is_model = f.read(len(ZIP_MAGIC)) == ZIP_MAGIC
+            head = f.read(len(LEGACY_TORCH_MAGIC))
+            is_model = head.startswith(ZIP_MAGIC) or head == LEGACY_TORCH_MAGIC
     if is_model:  # torch is imported only then: it costs a second and a half
         from reaction.mapping import load_model
 

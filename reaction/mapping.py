@@ -25,10 +25,14 @@ import io
 import json
 import math
 import os
+import pickle
+import pickletools
+import re
+import stat
 import zipfile
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 import torch
@@ -46,8 +50,13 @@ N_AUX = 10
 # exhaust a machine's memory. A config asking for more is refused before anything is allocated.
 MAX_PARAMETERS = 10_000_000
 # A model file's uncompressed content may hold little more than those weights; a zip that
-# inflates beyond this is refused from its central directory, before torch reads it.
+# inflates beyond this (read from its central directory), or a legacy file larger than this,
+# is refused before torch reads it.
 MAX_MODEL_BYTES = 128 * 1024 * 1024
+# A legacy torch file (torch < 1.6) opens with these two pickles (torch.serialization's
+# MAGIC_NUMBER and PROTOCOL_VERSION): fixed by the files already written, whatever torch does.
+_LEGACY_MAGIC = 0x1950A86A20F9469CFC6C
+_LEGACY_VERSION = 1001
 DEFAULT_MODEL_NAME = "default"  # names the packaged model wherever a model file is asked for
 # Ranges of the settings that scale values on the way through the network. Finite values far
 # outside them overflow float32 to inf/NaN in predict (head_scale 1e308, leaky_slope 1e30,
@@ -236,12 +245,268 @@ def _short(e: BaseException, limit: int = 160) -> str:
     return f"{type(e).__name__}: {text}" if text else type(e).__name__
 
 
+# Reading what a pickle would do without running it (pickletools), to refuse what torch's
+# weights-only unpickler would let allocate unbounded memory before the loader sees it.
+
+
+@dataclass(frozen=True)
+class _Global:
+    """A global a pickle names (GLOBAL ``module name``)."""
+
+    module: str
+    name: str
+
+
+_MARK = object()  # a pickle's MARK on the scan's stack
+_ANY = object()  # a value the scan does not follow: a dict, a tensor, what a call returns
+_ENCODED = object()  # what _codecs.encode returns: bytes from the pickle's data (protocol 2)
+_PUSHES_ARG = {
+    "INT", "BININT", "BININT1", "BININT2", "LONG", "LONG1", "LONG4", "FLOAT", "BINFLOAT",
+    "STRING", "BINSTRING", "SHORT_BINSTRING", "BINBYTES", "SHORT_BINBYTES", "BINBYTES8",
+    "BYTEARRAY8", "UNICODE", "BINUNICODE", "SHORT_BINUNICODE", "BINUNICODE8", "NONE",
+}  # fmt: skip
+_CONSTANTS = {"NEWTRUE": True, "NEWFALSE": False, "EMPTY_TUPLE": ()}
+_TENSOR_MODULES = ("torch", "torch.cuda", "torch.sparse", "torch.cuda.sparse")
+
+
+class _SizedAllocation(Exception):
+    """A call in a pickle that asks for memory by a number it declares, not by data it holds."""
+
+
+def _allocates(func: Any, args: Any) -> str | None:
+    """What ``func(*args)`` would allocate by a declared size, or None. torch's weights-only
+    allow-list lets ``bytearray(N)`` (N zeroed bytes) and the tensor constructors
+    (``torch.FloatTensor(N, M)``) through, from a file of a few bytes; torch.save writes
+    neither (a bytearray is pickled from its data, a tensor from its storage)."""
+    if not isinstance(func, _Global):
+        return None  # not a global: the unpickler refuses to call it
+    if (func.module, func.name) == ("torch._tensor", "_rebuild_from_type_v2"):
+        ok = isinstance(args, tuple) and len(args) > 2  # it calls args[0](*args[2])
+        return _allocates(args[0], args[2]) if ok else None
+    if func.module in ("builtins", "__builtin__") and func.name == "bytearray":
+        from_data = isinstance(args, tuple) and (
+            not args or args[0] is _ENCODED or isinstance(args[0], str | bytes)
+        )
+        return None if from_data else "bytearray(N)"
+    if func.module in _TENSOR_MODULES and func.name.endswith("Tensor"):
+        return f"{func.module}.{func.name}(...)"
+    return None
+
+
+def _scan_pickle(f: io.BytesIO) -> tuple[Any, list[Any]]:
+    """Walk the pickle at ``f``'s position to its STOP, running none of it: its value where
+    that is a literal (a number, string, None, or a tuple or list of them; else ``_ANY``) and
+    the persistent ids it loads.
+
+    ValueError for a malformed pickle, :class:`_SizedAllocation` for a call that would
+    allocate by a declared size. One stack holds the marks too: an opcode that would take a
+    mark for an item is malformed, as it is to torch's unpickler (which keeps marks apart)."""
+    stack: list[Any] = []
+    memo: dict[int, Any] = {}
+    pids: list[Any] = []
+
+    def pop() -> Any:
+        if not stack or stack[-1] is _MARK:
+            raise ValueError("the pickle's stack underflows")
+        return stack.pop()
+
+    def pop_mark() -> list[Any]:
+        for i in range(len(stack) - 1, -1, -1):
+            if stack[i] is _MARK:
+                items = stack[i + 1 :]
+                del stack[i:]
+                return items
+        raise ValueError("the pickle has no MARK where one is needed")
+
+    for op, arg, _ in pickletools.genops(f):
+        name = op.name
+        if name in _PUSHES_ARG:
+            stack.append(arg)
+        elif name in _CONSTANTS:
+            stack.append(_CONSTANTS[name])
+        elif name == "MARK":
+            stack.append(_MARK)
+        elif name == "TUPLE":
+            stack.append(tuple(pop_mark()))
+        elif name in ("TUPLE1", "TUPLE2", "TUPLE3"):
+            items = [pop() for _ in range(int(name[-1]))]
+            stack.append(tuple(reversed(items)))
+        elif name == "EMPTY_LIST":
+            stack.append([])
+        elif name in ("APPEND", "APPENDS"):
+            items = [pop()] if name == "APPEND" else pop_mark()
+            target = pop()
+            if isinstance(target, list):
+                target.extend(items)  # in place: the memo holds the same list
+            stack.append(target)
+        elif name in ("PUT", "BINPUT", "LONG_BINPUT", "MEMOIZE"):
+            if not stack or stack[-1] is _MARK:
+                raise ValueError("the pickle memoizes a MARK or nothing")
+            memo[len(memo) if name == "MEMOIZE" else arg] = stack[-1]
+        elif name in ("GET", "BINGET", "LONG_BINGET"):
+            if arg not in memo:
+                raise ValueError(f"the pickle reads memo {arg} before writing it")
+            stack.append(memo[arg])
+        elif name == "GLOBAL":
+            module, _, attr = arg.partition(" ")
+            stack.append(_Global(module, attr))
+        elif name in ("REDUCE", "NEWOBJ"):
+            args, func = pop(), pop()
+            what = _allocates(func, args)
+            if what:
+                raise _SizedAllocation(what)
+            stack.append(_ENCODED if func == _Global("_codecs", "encode") else _ANY)
+        elif name in ("BINPERSID", "PERSID"):
+            pids.append(pop() if name == "BINPERSID" else arg)
+            stack.append(_ANY)
+        elif name == "STOP":
+            return pop(), pids
+        else:  # any other opcode: its stack effect as pickletools documents it
+            before = op.stack_before
+            if pickletools.markobject in before:
+                pop_mark()
+                before = before[: before.index(pickletools.markobject)]
+            for _ in before:
+                pop()
+            stack.extend(_ANY for _ in op.stack_after)
+    raise ValueError("the pickle ends before its STOP")
+
+
+def _legacy_storage_bytes(pids: list[Any]) -> dict[Any, int]:
+    """The bytes each storage of a legacy torch file takes, by key, from the persistent ids of
+    its pickle: ``("storage", type, key, location, numel, view)``, as torch < 1.6 wrote them.
+    torch allocates a key's storage at its first id, before reading any of it."""
+    sizes: dict[Any, int] = {}
+    for pid in pids:
+        ok = isinstance(pid, tuple) and len(pid) == 6 and pid[0] in ("storage", b"storage")
+        storage_type, key, numel = (pid[1], pid[2], pid[4]) if ok else (None, None, None)
+        if not (
+            isinstance(storage_type, _Global)
+            and isinstance(key, str | bytes)
+            and isinstance(numel, int)
+            and not isinstance(numel, bool)
+            and numel >= 0
+        ):
+            raise ValueError("a storage reference that torch.save does not write")
+        try:
+            itemsize = torch.serialization.StorageType(storage_type.name).dtype.itemsize
+        except (KeyError, AttributeError):
+            raise ValueError(f"a storage of unknown type {storage_type.name!r}") from None
+        sizes.setdefault(key, numel * itemsize)
+    return sizes
+
+
+def _legacy_magic(head: bytes) -> Any:
+    """The value of the first pickle in ``head`` (a legacy torch file opens with a magic
+    number), or None when it is not a pickle of a literal."""
+    try:
+        value, _ = _scan_pickle(io.BytesIO(head))
+    except (ValueError, _SizedAllocation):
+        return None
+    return None if value is _ANY else value
+
+
+def _sized_allocation(path: Path, what: str, e: _SizedAllocation) -> ModelFileError:
+    return ModelFileError(
+        f"{path}: the {what} asks for memory by size ({e}), which torch.save never writes;"
+        " refusing to load it"
+    )
+
+
+def _read_legacy(path: Path, what: str, f: BinaryIO) -> bytes:
+    """The bytes of the legacy torch file (torch < 1.6) open as ``f``, checked before torch
+    reads them: five pickles (magic number, format version, system info, the object, its
+    storage keys), then each storage as its element count (8 bytes) and raw bytes. torch
+    allocates every storage the object declares before reading any data, so a file of a few
+    bytes could ask for gigabytes: the storages must fit in what the file holds, and the file
+    in ``MAX_MODEL_BYTES`` (a larger one is refused unread)."""
+    f.seek(0)
+    size = os.fstat(f.fileno()).st_size
+    data = f.read(MAX_MODEL_BYTES + 1) if size <= MAX_MODEL_BYTES else b""
+    if size > MAX_MODEL_BYTES or len(data) > MAX_MODEL_BYTES:  # or it grew while read
+        raise ModelFileError(
+            f"{path}: the {what} holds {max(size, len(data)):,} bytes (at most"
+            f" {MAX_MODEL_BYTES:,}); refusing to load it"
+        )
+    stream = io.BytesIO(data)
+    try:
+        _scan_pickle(stream)  # the magic number, read by the caller
+        version, _ = _scan_pickle(stream)
+        if version != _LEGACY_VERSION:
+            raise ModelFileError(
+                f"{path}: a legacy {what} of an unknown format version (torch wrote"
+                f" {_LEGACY_VERSION})"
+            )
+        _scan_pickle(stream)  # system info
+        _, pids = _scan_pickle(stream)
+        keys, _ = _scan_pickle(stream)
+        sizes = _legacy_storage_bytes(pids)
+        if not isinstance(keys, list) or not all(isinstance(k, str | bytes) for k in keys):
+            raise ValueError("its storage keys are not a list of strings")
+        if sizes.keys() - set(keys):  # torch would leave it uninitialised: stale memory
+            raise ValueError("a storage without data")
+        if set(keys) - sizes.keys():
+            raise ValueError("data for a storage that is never declared")
+    except ModelFileError:
+        raise
+    except _SizedAllocation as e:
+        raise _sized_allocation(path, what, e) from None
+    except ValueError as e:  # pickletools' and ours: a truncated or malformed pickle
+        raise ModelFileError(f"{path}: a corrupt {what} ({_short(e)})") from None
+    declared = sum(8 + sizes[k] for k in keys)  # torch reads them in the keys' order
+    held = len(data) - stream.tell()
+    if declared > held:
+        raise ModelFileError(
+            f"{path}: the {what} declares {declared:,} bytes of weights but holds {held:,}"
+            " (truncated, or crafted); refusing to load it"
+        )
+    return data
+
+
+def _check_zip(path: Path, what: str, f: BinaryIO) -> None:
+    """Refuse a torch zip file before torch reads it: entries inflating to more than
+    ``MAX_MODEL_BYTES`` (read from the central directory: a small zip can decompress to
+    gigabytes), and pickles asking for memory by size."""
+    with zipfile.ZipFile(f) as archive:
+        infos = archive.infolist()
+        total = sum(info.file_size for info in infos)
+        if total > MAX_MODEL_BYTES:
+            raise ModelFileError(
+                f"{path}: the {what} inflates to {total:,} bytes (at most {MAX_MODEL_BYTES:,});"
+                " refusing to load it"
+            )
+        for info in infos:  # every pickle torch may read, a name given twice included
+            if info.filename.endswith(".pkl"):
+                try:
+                    _scan_pickle(io.BytesIO(archive.read(info)))
+                except ValueError:
+                    pass  # malformed: torch's unpickler stops there too, and says why
+                except _SizedAllocation as e:
+                    raise _sized_allocation(path, what, e) from None
+
+
+def _open_regular(path: Path, what: str) -> BinaryIO:
+    """``path`` opened for reading; a FIFO, socket or device is refused unread (O_NONBLOCK:
+    opening a FIFO put there after a check of the path does not wait for a writer)."""
+    f = os.fdopen(os.open(path, os.O_RDONLY | os.O_NONBLOCK), "rb")
+    if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
+        f.close()
+        raise ModelFileError(f"{path}: the {what} is not a regular file (a FIFO, socket or device)")
+    return f
+
+
 def read_torch_file(path: str | Path, what: str = "model file") -> Any:
-    """The content of a torch zip file, loaded with ``weights_only`` (no code runs).
+    """The content of a file torch.save wrote, loaded with ``weights_only`` (no code runs):
+    a zip archive (torch >= 1.6) or a legacy file (torch < 1.6, as the original EMPATHIC code
+    saved its weights).
 
     Refused with :class:`ModelFileError`, before torch allocates anything: a missing file, a
-    folder, a file that is not a zip archive, a corrupt archive, and one whose entries inflate
-    to more than ``MAX_MODEL_BYTES`` (a small zip can decompress to gigabytes)."""
+    folder, a FIFO, socket or device, a file in neither format, a corrupt one, a zip whose
+    entries inflate to more than ``MAX_MODEL_BYTES``, a legacy file larger than that or
+    declaring more storage than it holds, and a pickle that asks for memory by size
+    (``bytearray(N)``, ``torch.FloatTensor(N)``: torch's weights-only allow-list lets both
+    through). torch refuses a global off that allow-list (``os.system``, ...) unrun; once
+    loaded, a tensor without plain CPU data (meta, sparse, nested) is refused too."""
     path = Path(path)
     if not path.exists():
         raise ModelFileError(f"{path}: no such {what}")
@@ -250,27 +515,89 @@ def read_torch_file(path: str | Path, what: str = "model file") -> Any:
     if not path.is_file():  # opening a FIFO blocks until a writer comes, maybe forever
         raise ModelFileError(f"{path}: the {what} is not a regular file (a FIFO, socket or device)")
     try:
-        if not zipfile.is_zipfile(path):
-            raise ModelFileError(
-                f"{path}: not a {what} (not a torch zip archive: saved by torch.save?)"
-            )
-        with zipfile.ZipFile(path) as archive:
-            total = sum(info.file_size for info in archive.infolist())
-    except ModelFileError:
-        raise
+        f = _open_regular(path, what)
     except OSError as e:
         raise ModelFileError(f"{path}: cannot read the {what}: {e.strerror or e}") from None
-    except Exception as e:  # zipfile raises BadZipFile, ValueError, ... on a corrupt directory
-        raise ModelFileError(f"{path}: a corrupt {what} ({_short(e)})") from None
-    if total > MAX_MODEL_BYTES:
-        raise ModelFileError(
-            f"{path}: the {what} inflates to {total:,} bytes (at most {MAX_MODEL_BYTES:,});"
-            " refusing to load it"
+    with f:
+        try:
+            head = f.read(64)  # holds the legacy magic number's pickle (15 bytes)
+            magic = _legacy_magic(head)
+            if magic == _LEGACY_MAGIC:  # what was checked is what torch reads
+                source: BinaryIO = io.BytesIO(_read_legacy(path, what, f))
+            elif zipfile.is_zipfile(f):
+                _check_zip(path, what, f)
+                f.seek(0)
+                source = f
+            elif isinstance(magic, int):
+                raise ModelFileError(
+                    f"{path}: not a {what} (a pickle without torch's magic number: corrupt, or"
+                    " not saved by torch.save)"
+                )
+            else:
+                raise ModelFileError(
+                    f"{path}: not a {what} (not a torch zip archive, nor a legacy torch file:"
+                    " saved by torch.save?)"
+                )
+        except ModelFileError:
+            raise
+        except OSError as e:
+            raise ModelFileError(f"{path}: cannot read the {what}: {e.strerror or e}") from None
+        except Exception as e:  # zipfile raises BadZipFile, ValueError, ... on a corrupt file
+            raise ModelFileError(f"{path}: a corrupt {what} ({_short(e)})") from None
+        try:
+            content = torch.load(source, map_location="cpu", weights_only=True)
+        except pickle.UnpicklingError as e:
+            raise _refused_pickle(path, what, e) from None
+        except Exception as e:  # torch raises many kinds for a corrupt or foreign file
+            raise ModelFileError(f"{path}: not a readable {what} ({_short(e)})") from None
+    odd = _odd_tensor(content)
+    if odd:
+        raise ModelFileError(f"{path}: the {what} holds a {odd} tensor, not plain weights")
+    return content
+
+
+def _odd_tensor(content: Any) -> str | None:
+    """The kind of the first tensor in ``content`` that holds no plain CPU data (meta, sparse,
+    nested: weights-only loading makes them, and every reader of weights fails on them), or
+    None. Walked without recursion: a pickle may nest a million lists deep."""
+    todo, seen = [content], set()
+    while todo:
+        item = todo.pop()
+        if id(item) in seen:
+            continue
+        seen.add(id(item))
+        if isinstance(item, torch.Tensor):
+            if item.is_meta:
+                return "meta (data-less)"
+            if item.is_nested:
+                return "nested"
+            if item.layout != torch.strided:
+                return str(item.layout).removeprefix("torch.").replace("_", " ")
+        elif isinstance(item, dict):
+            todo.extend(item.keys())
+            todo.extend(item.values())
+        elif isinstance(item, list | tuple | set | frozenset):
+            todo.extend(item)
+    return None
+
+
+def _refused_pickle(path: Path, what: str, e: pickle.UnpicklingError) -> ModelFileError:
+    """The error for a pickle torch's weights-only unpickler refused: its reason, without the
+    advice around it to load the file unsafely."""
+    lines = [line.strip() for line in str(e).splitlines() if line.strip()]
+    if len(lines) > 1 and lines[-1].startswith("Check the documentation"):
+        lines.pop()  # torch's pointer to its docs follows the reason
+    reason = lines[-1].split("WeightsUnpickler error: ")[-1] if lines else ""
+    found = re.search(r"GLOBAL (\S+)", reason)
+    if found:
+        return ModelFileError(
+            f"{path}: the {what}'s pickle names {found[1]}, which weights-only loading refuses"
+            " (code or an object, not weights); nothing was run"
         )
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # torch raises many kinds for a corrupt or foreign file
-        raise ModelFileError(f"{path}: not a readable {what} ({_short(e)})") from None
+    return ModelFileError(
+        f"{path}: not a readable {what} (weights-only loading refused it:"
+        f" {_short(pickle.UnpicklingError(reason))})"
+    )
 
 
 def _not_float(state: dict[str, Any]) -> list[str]:

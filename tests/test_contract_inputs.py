@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import pickle
 import zipfile
 from collections.abc import Callable
 from pathlib import Path
@@ -59,6 +60,32 @@ def _zip(name: str, members: dict[str, bytes]) -> Make:
         with zipfile.ZipFile(p, "w") as z:
             for k, v in members.items():
                 z.writestr(k, v)
+        return p
+
+    return make
+
+
+class _Call:
+    """Pickled as the call ``func(*args)``: what an unpickler would run."""
+
+    def __init__(self, func, *args):
+        self.func, self.args = func, args
+
+    def __reduce__(self):
+        return self.func, self.args
+
+
+def _legacy_torch(name: str, content: Callable, cut: int | None = None) -> Make:
+    """``content(torch, folder)`` as torch < 1.6 saved it (the legacy format), cut to ``cut``
+    bytes if given. Anything the pickle ran would show as a new file in the folder."""
+
+    def make(d: Path) -> Path:
+        import torch
+
+        p = d / name
+        torch.save(content(torch, d), p, _use_new_zipfile_serialization=False)
+        if cut is not None:
+            p.write_bytes(p.read_bytes()[:cut])
         return p
 
     return make
@@ -138,6 +165,13 @@ MODEL_FILES: dict[str, Make] = {
     "text": _write("m.pt", b"hello\n"),
     "a zip, not torch": _zip("m.pt", {"a.txt": b"hello"}),
     "a zip bomb": _zip("m.pt", {"archive/data.pkl": b"\0" * 50_000_000}),
+    "a pickle, not torch's": _write("m.pt", pickle.dumps(7, protocol=2)),
+    "a legacy torch file, cut short": _legacy_torch(
+        "m.pt", lambda torch, _: {"w": torch.zeros(1000)}, cut=-100
+    ),
+    "a legacy torch file running os.system": _legacy_torch(
+        "m.pt", lambda _, d: _Call(os.system, f"touch {d / 'ran'}")
+    ),
     "a FIFO": _fifo("m.pt"),
 }
 

@@ -1,14 +1,19 @@
 """Model files that torch reads but whose content is wrong, given to every command that reads a
 model: each is refused with exit 2 naming the file (never an internal error), and nothing is
-written. Also the inputs beside them: a FIFO as the model, out-of-range --lambda and
+written. Each comes twice: in torch's zip format and in its legacy one (torch < 1.6). Then
+pickles that would run code or allocate by a declared size, in both formats: refused, nothing
+run. Also the inputs beside them: a FIFO as the model, out-of-range --lambda and
 --repetitions, and a participant file whose simulation seed numpy cannot take."""
 
 from __future__ import annotations
 
+import collections
 import copy
 import json
 import os
+import pickle
 import shutil
+import sys
 
 import numpy as np
 import pytest
@@ -50,6 +55,12 @@ def _int_weights(p):
     p["state_dict"]["out.weight"] = p["state_dict"]["out.weight"].to(torch.int32)
 
 
+# how each format is written: torch >= 1.6 writes zip files, torch < 1.6 the legacy format
+SAVE = {
+    "zip": torch.save,
+    "legacy": lambda obj, path: torch.save(obj, path, _use_new_zipfile_serialization=False),
+}
+
 # name -> (edit of the payload, a word the error names)
 HOSTILE = {
     "history a string": (_meta("history", "abc"), "history"),
@@ -75,13 +86,14 @@ HOSTILE = {
 
 def _commands(model, dataset, out):
     frames = dataset / "P01" / "episode_1" / "frames.csv"
-    return {
+    commands = {
         "model info": ("model", "info", model),
         "evaluate": ("evaluate", model, dataset, "--out", out),
         "evaluate --baselines": ("evaluate", model, dataset, "--out", out, "--baselines"),
         "evaluate-priors": ("evaluate-priors", model, dataset, "--out", out, "--repetitions", 2),
         "features --config": ("features", frames, "--config", model, "--out", out / "f.csv"),
     }
+    return commands
 
 
 def _run(capsys, *args):
@@ -95,15 +107,16 @@ def _last_line(err: str) -> str:
     return err.rstrip().split("\n")[-1].split("\r")[-1]  # after a progress bar, if any
 
 
+@pytest.mark.parametrize("fmt", sorted(SAVE))
 @pytest.mark.parametrize("case", sorted(HOSTILE))
 def test_a_hostile_model_is_refused_by_every_command_naming_it(
-    case, trained, tiny_dataset, tmp_path, capsys
+    case, fmt, trained, tiny_dataset, tmp_path, capsys
 ):
     edit, word = HOSTILE[case]
     payload = copy.deepcopy(trained[1])
     edit(payload)
     bad = tmp_path / "bad.pt"
-    torch.save(payload, bad)
+    SAVE[fmt](payload, bad)
     out = tmp_path / "out"
     for name, args in _commands(bad, tiny_dataset, out).items():
         code, _, err = _run(capsys, *args)
@@ -111,6 +124,89 @@ def test_a_hostile_model_is_refused_by_every_command_naming_it(
         assert code == 2 and line.startswith(f"empathic: error: {bad}: "), (name, err)
         assert word in line, (name, line)
         assert not out.exists(), (name, sorted(os.listdir(out)))
+
+
+class _Call:
+    """Pickled as the call ``func(*args)``: what an unpickler would run."""
+
+    def __init__(self, func, *args):
+        self.func, self.args = func, args
+
+    def __reduce__(self):
+        return self.func, self.args
+
+
+def _victims(tmp_path):
+    """What a pickle that ran would change: a file it writes, a folder it removes."""
+    folder = tmp_path / "victim"
+    folder.mkdir(exist_ok=True)
+    return tmp_path / "ran", folder
+
+
+# name -> (the pickled object, given what it would harm; words the error holds). Each is
+# written by torch.save itself, in both formats.
+HOSTILE_PICKLES = {
+    "os.system": (lambda ran, _: _Call(os.system, f"touch {ran}"), "names posix.system"),
+    "eval": (lambda ran, _: _Call(eval, f"open({str(ran)!r}, 'w')"), "names eval"),
+    "exec in a state dict": (
+        lambda ran, _: {"out.weight": _Call(exec, f"open({str(ran)!r}, 'w')")},
+        "names exec",
+    ),
+    "shutil.rmtree, off the allow-list": (
+        lambda _, folder: _Call(shutil.rmtree, str(folder)),
+        "names shutil.rmtree",
+    ),
+    "sys.exit, a blocked module": (lambda *_: _Call(sys.exit, 3), "names sys.exit"),
+    "a class off the allow-list": (
+        lambda *_: {"state_dict": collections.deque([1])},
+        "names collections.deque",
+    ),
+    # on the allow-list, but allocating what the pickle declares (zeroed: memory really used)
+    "bytearray of 1 PiB": (lambda *_: _Call(bytearray, 2**50), "memory by size"),
+    "a tensor constructor of 4 PiB": (
+        lambda *_: {"w": _Call(torch.FloatTensor, 2**25, 2**25)},
+        "memory by size",
+    ),
+    "bytearray through _rebuild_from_type_v2": (
+        lambda *_: _Call(
+            torch._tensor._rebuild_from_type_v2, bytearray, torch.Tensor, (2**50,), {}
+        ),
+        "memory by size",
+    ),
+}
+
+
+@pytest.mark.parametrize("fmt", sorted(SAVE))
+@pytest.mark.parametrize("case", sorted(HOSTILE_PICKLES))
+def test_a_pickle_that_would_run_code_or_allocate_is_refused_and_nothing_runs(
+    case, fmt, tiny_dataset, tmp_path, capsys
+):
+    make, words = HOSTILE_PICKLES[case]
+    ran, folder = _victims(tmp_path)
+    bad = tmp_path / "bad.pt"
+    SAVE[fmt](make(ran, folder), bad)
+    out = tmp_path / "out"
+    commands = _commands(bad, tiny_dataset, out)
+    commands["model import-original"] = ("model", "import-original", bad, out / "m.pt")
+    for name, args in commands.items():
+        code, _, err = _run(capsys, *args)
+        line = _last_line(err)
+        assert code == 2 and line.startswith(f"empathic: error: {bad}: "), (name, err)
+        assert words in line, (name, line)
+        assert not out.exists(), name
+    assert not ran.exists() and folder.is_dir(), "the pickle ran"
+
+
+@pytest.mark.parametrize("fmt", sorted(SAVE))
+def test_torch_itself_refuses_code_in_either_format_with_weights_only(fmt, tmp_path):
+    # what read_torch_file relies on: torch's weights-only unpickler reads the legacy format
+    # (torch < 1.6) as well as the zip one, and refuses a global off its allow-list unrun
+    ran, _ = _victims(tmp_path)
+    bad = tmp_path / "bad.pt"
+    SAVE[fmt](_Call(os.system, f"touch {ran}"), bad)
+    with pytest.raises(pickle.UnpicklingError, match=r"posix\.system"):
+        torch.load(bad, weights_only=True)
+    assert not ran.exists()
 
 
 def test_a_history_without_losses_is_refused_by_evaluate_before_any_output(

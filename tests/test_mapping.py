@@ -476,3 +476,29 @@ def test_a_cut_torch_message_never_ends_mid_word(tmp_path):
         MappingModel.load(bad)
     text = str(e.value)
     assert text.endswith(")") and (" ..." in text or len(text) < 260)
+
+
+# HOSTILE_MODELS' cases that torch.save writes, again in the legacy format (torch < 1.6); the
+# others are zip archives or no torch file at all, the same in either format
+ZIP_OR_NO_TORCH_FILE = {
+    "empty file",
+    "text",
+    "a folder",
+    "a zip of garbage",
+    "a corrupt zip",
+    "a zip bomb",
+}
+
+
+@pytest.mark.parametrize("case", sorted(HOSTILE_MODELS.keys() - ZIP_OR_NO_TORCH_FILE))
+def test_hostile_model_files_in_the_legacy_format_are_refused_too(case, tmp_path, cli, monkeypatch):
+    assert HOSTILE_MODELS.keys() >= ZIP_OR_NO_TORCH_FILE  # the names above are still cases
+    save, saved = torch.save, []
+
+    def save_legacy(obj, f):
+        saved.append(f)
+        save(obj, f, _use_new_zipfile_serialization=False)
+
+    monkeypatch.setattr(torch, "save", save_legacy)
+    test_hostile_model_files_are_refused_by_every_model_command(case, tmp_path, cli)
+    assert saved[:1] == [tmp_path / "bad.pt"]  # the hostile file itself was written legacy
