@@ -167,6 +167,22 @@ def register(commands: argparse._SubParsersAction) -> None:
         help=f"game seconds per step (default {STUDY_STEP_PERIOD}, the studies' pace)",
     )
     online.add_argument(
+        "--pickup-period",
+        type=float_in(0.0, 60.0, lo_open=True),
+        default=None,
+        metavar="SECONDS",
+        help="game seconds a step that took an object stays on screen (default: --step-period;"
+        " the stage-1 replays: --step-period 0.79 --pickup-period 1.17)",
+    )
+    online.add_argument(
+        "--lockstep",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="run on game time alone, so that the same --seed gives the same session at any"
+        " --time-scale and on any machine: a step waits for its action, the agent for the"
+        " frames (default: on for sim, flat and replay sources; a webcam cannot wait)",
+    )
+    online.add_argument(
         "--headless", action="store_true", help="no game window and no rerun viewer"
     )
     add_common_options(online, online=True)
@@ -375,6 +391,23 @@ def _check_source(source: Source, time_scale: float) -> Path | None:
     return None
 
 
+LOCKSTEP_SOURCES = ("sim", "flat", "replay")
+"""Sources that follow the game clock exactly: their sessions run lockstep by default."""
+
+
+def _lockstep(source: Source, asked: bool | None) -> bool:
+    """``--lockstep``: by default on for the sources that can follow the game clock; refused
+    for a webcam (a person does not wait). ``external``: only if asked (the program must
+    answer every step with a sync, docs/protocol.md)."""
+    if asked is None:
+        return source.kind in LOCKSTEP_SOURCES
+    if asked and source.kind not in (*LOCKSTEP_SOURCES, "external"):
+        raise CommandError(
+            "--lockstep", f"--source {source} runs in real time: a camera cannot wait for the game"
+        )
+    return asked
+
+
 def _check_model(spec: str) -> Path | None:
     from reaction.mapping import is_default_name, load_model
 
@@ -404,6 +437,8 @@ PASSED = {  # online option -> (the node flag, how to give it), if the node take
     "level": "--level",
     "steps": "--steps",
     "step_period": "--step-period",
+    "pickup_period": "--pickup-period",
+    "lockstep": "--lockstep",
     "headless": "--headless",
     "model": "--model",
     "prior": "--prior",
@@ -452,6 +487,7 @@ def plan_session(args: argparse.Namespace) -> Plan:
             f"{args.steps} is more than level {level.name!r}'s limit of {level.step_limit}",
         )
     source_file = _check_source(args.source, args.time_scale)
+    args.lockstep = _lockstep(args.source, args.lockstep)
     prior_file = _check_prior(args.prior)
     model_file = _check_model(args.model)
     inputs = [_level_file(args.level), source_file, prior_file, model_file]
@@ -858,9 +894,16 @@ def _print_summary(plan: Plan, recorder: Any) -> None:
     if s["tied"] > 1:
         ranking += f" (drawn from {s['tied']} tied)"
     tau = "" if s["tau"] is None else f" (tau {s['tau']:+.2f})"
+    earned = "" if s["return"] is None else f", return {s['return']:+g}"
+    late = ""
+    if s["late"]:
+        late = (
+            f", {s['late']} updates late (by up to {s['late_max_steps']} steps,"
+            f" {s['late_max_s']:.2f} s game time)"
+        )
     print(
-        f"session {plan.session}: {s['steps']} steps, return {s['return']:+g}{ranking}{tau},"
-        f" {s['predictions']} predictions, {s['fallbacks']} fallbacks; saved in {plan.out}"
+        f"session {plan.session}: {s['steps']} steps{earned}{ranking}{tau},"
+        f" {s['predictions']} predictions{late}, {s['fallbacks']} fallbacks; saved in {plan.out}"
     )
 
 

@@ -138,7 +138,7 @@ def _split_store(source: str, session: int | None) -> tuple[Path, int] | None:
 
 
 def _load(args: argparse.Namespace) -> tuple[list[Any], list[Path]]:
-    """The work items and the input files: [("agent", messages, settings, label, src)] or
+    """The work items and the input files: [("agent", messages, settings, label, src, score)] or
     [("recording", Recording)]."""
     from app.study import replay as rp
 
@@ -187,10 +187,18 @@ def _load_store(args: argparse.Namespace, path: Path, session: int) -> tuple[lis
             if ep["attempt"] > 1:
                 label += f"-attempt{ep['attempt']}"
             messages = _messages(store, ep["id"], f"{path}#{session}")
+            if messages and rp.messages_protocol(messages) != rp.PROTOCOL_VERSION:
+                warn(
+                    f"{path}#{session}: episode {ep['index']} was recorded with the live"
+                    f" protocol's version {rp.messages_protocol(messages)}: replayed from its"
+                    " frames and steps (its agent's own decisions cannot be replayed)"
+                )
+                messages = []
             if messages:
                 agent = (ses.get("config") or {}).get("agent")
                 settings = rp.AgentSettings.from_dict(agent, f"{path}#{session}")
-                items.append(("agent", messages, settings, label, f"{path}#{session}"))
+                score = float(ep.get("earnings") or 0.0)
+                items.append(("agent", messages, settings, label, f"{path}#{session}", score))
             elif ep["kind"] != "practice":
                 items.append(("recording", rp.store_recording(store, ep, label)))
     if not items:
@@ -283,9 +291,11 @@ def run(args: argparse.Namespace) -> int:
     for item, seed in zip(tqdm(items, desc="replaying", unit="episode", disable=len(items) < 3),
                           seeds, strict=True):  # fmt: skip
         if item[0] == "agent":
-            _, messages, settings, label, src = item
+            _, messages, settings, label, src, score = item
             model = model_for(args.model if args.model is not None else settings.model)
-            r = rp.replay_agent(messages, model, settings, label=label, source=src, prior=prior)
+            r = rp.replay_agent(
+                messages, model, settings, label=label, source=src, prior=prior, score=score
+            )
             recordings.append(None)
         else:
             rec = item[1]

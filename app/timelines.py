@@ -6,7 +6,6 @@ import numpy as np
 
 from reaction.timeline import NearMiss, Step, Timeline
 from robotaxi.episode import Episode
-from robotaxi.rules import State
 
 STEP_PERIOD = 0.79
 """Seconds per step in the stage-1 replays of recorded episodes (thesis)."""
@@ -14,24 +13,54 @@ PICKUP_PERIOD = 1.17
 """Seconds a pickup step stayed on screen in those replays."""
 
 
+class NearMisses:
+    """Near misses, step by step: the moments the taxi comes right next to an object (one of
+    the four cells beside its head) and then does not take it - what a viewer may react to
+    without any reward. Whether it took the object is known one step later, so :meth:`add`
+    returns the previous step's near misses, and :meth:`finish` the last step's.
+
+    Cells are ``(x, y)``; ``objects`` maps a cell to its object's name. The start state is not
+    a step: the first step given is the start (step 0), whose near misses are never counted.
+    One detector serves the offline timeline (:func:`near_misses`) and the live reaction
+    node, so a live participant sees the near misses a recorded one did."""
+
+    def __init__(self) -> None:
+        self._before: set[tuple[int, int]] = set()
+        self._pending: tuple[int, list[tuple[tuple[int, int], str]]] | None = None
+
+    def add(
+        self, step: int, head: tuple[int, int], objects: dict[tuple[int, int], str]
+    ) -> list[tuple[int, str]]:
+        """Step ``step``'s state; returns ``(step, object)`` of the previous step's misses."""
+        out = self._resolve(head)
+        if step == 0:
+            return out
+        x, y = head
+        close = {c for c in ((x + 1, y), (x - 1, y), (x, y + 1), (x, y - 1)) if c in objects}
+        new = sorted(close - self._before)  # sorted: the order keys each miss's draws
+        self._pending = (step, [(c, objects[c]) for c in new])
+        self._before = close
+        return out
+
+    def finish(self) -> list[tuple[int, str]]:
+        """The last step's near misses (nothing comes after it)."""
+        return self._resolve(None)
+
+    def _resolve(self, head: tuple[int, int] | None) -> list[tuple[int, str]]:
+        if self._pending is None:
+            return []
+        step, cells = self._pending
+        self._pending = None
+        return [(step, name) for cell, name in cells if cell != head]
+
+
 def near_misses(episode: Episode) -> list[tuple[int, str]]:
-    """(step, object) where the taxi comes right next to an object and then does not take it:
-    the moments a viewer may react to without any reward."""
-    out = []
-    before: set = set()
-    for i, state in enumerate(episode.states[1:], start=1):
-        nxt = episode.steps[i].state.head if i < len(episode.steps) else None
-        close = {c for c in _neighbours(state) if c in state.objects}
-        for cell in close - before:
-            if cell != nxt:
-                out.append((i, state.objects[cell].key))
-        before = close
-    return out
-
-
-def _neighbours(state: State):
-    x, y = state.head
-    return ((x + 1, y), (x - 1, y), (x, y + 1), (x, y - 1))
+    """``(step, object)`` of every near miss of an episode (see :class:`NearMisses`)."""
+    detector, out = NearMisses(), []
+    for i, state in enumerate(episode.states):
+        objects = {cell: t.key for cell, t in state.objects.items()}
+        out += detector.add(i, state.head, objects)
+    return out + detector.finish()
 
 
 def episode_timeline(

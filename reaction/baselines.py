@@ -191,13 +191,12 @@ def latent_event_reactions(
 ) -> tuple[Participant, list[Reaction]]:
     """The participant and every reaction ``SimulatedParticipant(model, person_seed,
     participant_id).watch(timeline, seed=watch_seed)`` drew (reward events first, then near
-    misses and idle ones; ``Reaction.event`` indexes ``timeline.events()``). Reactions are
-    drawn before anything is rendered, so they need no frames; a caller that must be sure they
-    are the recorded ones checks them against the recording (e.g. its gesture annotations)."""
+    misses and idle ones; ``Reaction.event`` indexes ``timeline.events()``). Each is drawn
+    from a generator of its own, keyed by what it answers, so they need no frames; a caller
+    that must be sure they are the recorded ones checks them against the recording (e.g. its
+    gesture annotations)."""
     person = SimulatedParticipant(model, seed=person_seed, participant_id=participant_id)
-    # the generator watch() seeds: reactions are its first draws
-    rng = np.random.default_rng([person.params.seed, watch_seed, 0xFACE])
-    return person.params, person.reactions(timeline, rng)
+    return person.params, person.reactions(timeline, watch_seed)
 
 
 def reactions_by_event(reactions: list[Reaction], n_events: int) -> list[Reaction | None]:

@@ -465,6 +465,12 @@ class StreamingExtractor:
 
     window_at = window  # the name live code has used
 
+    def timestamp_of(self, index: int) -> float | None:
+        """The camera time of absolute raw frame ``index``, if it has arrived and is kept."""
+        if not self.first_kept <= index < self.frames_seen:
+            return None
+        return self._t[index - self.first_kept]
+
     def frame_index_at(self, t: float) -> int | None:
         """The absolute index of the first frame at or after camera time ``t``; None while no
         such frame has arrived. Raises FramesEvictedError when that frame may have been

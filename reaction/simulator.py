@@ -29,8 +29,11 @@ reactions it drew, which is what an ideal observer would know (:func:`ideal_obse
 
 from __future__ import annotations
 
+import bisect
+import dataclasses
 import math
 import os
+from collections import Counter
 from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -375,20 +378,22 @@ def amused_habits(p: Participant) -> dict[str, float]:
 class Reaction:
     """A reaction the simulator drew (what an ideal observer would see without noise)."""
 
-    onset: float  # game clock
+    onset: float  # on the clock of the stimulus it answers (see SimulatedParticipant.reactions)
     duration: float
     intensity: float
     gestures: tuple[str, ...]
     sentiment: str  # "positive" | "negative" | "neutral"
     cause: str  # "event" | "near_miss" | "idle"
     event: int | None = None  # index of the reward event it answers
+    # amplitude (rad) and frequency (Hz) of its head nod and of its head shake, if it has them
+    waves: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True, eq=False)
 class Session:
     frames: FrameStream  # camera clock
     annotations: np.ndarray  # (N, 10) per-frame values of ANNOTATIONS
-    reactions: list[Reaction]
+    reactions: list[Reaction]  # game clock
     clock_offset: float  # camera time = game time + clock_offset
 
 
@@ -413,13 +418,34 @@ def _envelope(t: np.ndarray, onset: float, duration: float) -> np.ndarray:
     return out
 
 
+# --- keyed draws -----------------------------------------------------------------------------
+# Every draw comes from a generator keyed by what it is for: (participant seed, session seed,
+# kind, index). What a participant does at an event never depends on how many draws came
+# before it, on how frames were cut into chunks or on when they were asked for, so the live
+# participant and ``watch`` of the same timeline give the same frames.
+
+_EVENT, _FLAT, _NEAR_MISS, _BLOCK, _FRAMES, _DRIFT = 0xE7E27, 0xF1A7, 0x2EA2, 0xB10C, 0xF2A3, 0xD21F
+
+BLOCK_SECONDS = 1.0
+"""Camera seconds per block of background (idle expressions, blinks, glances, tracking losses):
+each block's are drawn from a generator of its own."""
+FRAME_BLOCK = 64
+"""Frames per block of per-frame noise, drawn from a generator of its own."""
+
+
+def _keyed(person_seed: int, seed: int, kind: int, *index: int) -> np.random.Generator:
+    # SeedSequence entropy takes non-negative integers only: the sign goes in a word of its own
+    words = [w for i in index for w in (int(i < 0), abs(int(i)))]
+    return np.random.default_rng([int(person_seed), int(seed), kind, *words])
+
+
 class SimulatedParticipant:
     """``SimulatedParticipant(seed=3).watch(timeline)`` -> a :class:`Session` of frames.
 
-    ``watch`` renders a whole timeline known in advance; :meth:`live` gives the incremental
-    form (:class:`LiveParticipant`) that reacts to events as they are announced and renders
-    frames as the camera clock advances. Both draw reactions with the same methods and render
-    them with the same :class:`_Renderer`."""
+    :meth:`live` gives the participant watching live (:class:`LiveParticipant`): told of events
+    as they appear on screen, rendering frames as the camera clock advances. :meth:`watch` is
+    that same live participant told of a whole timeline in advance, so the two give the same
+    frames for the same timeline and seed."""
 
     def __init__(
         self,
@@ -430,78 +456,74 @@ class SimulatedParticipant:
         self.model = model or ReactionModel()
         self.params = draw_participant(self.model, seed, participant_id)
 
-    def reactions(self, timeline: Timeline, rng: np.random.Generator) -> list[Reaction]:
-        """Draw the reactions to a timeline (events, near misses, idle behaviour)."""
-        out: list[Reaction] = []
+    def reactions(self, timeline: Timeline, seed: int = 0, tail: float = 4.0) -> list[Reaction]:
+        """Every reaction :meth:`watch` draws for ``timeline``, on the game clock: to the reward
+        events (``Reaction.event`` indexes ``timeline.events()``), to the near misses, and the
+        idle ones. Nothing is rendered."""
+        offset = timeline.clock_offset
+        out = []
         for e, event in enumerate(timeline.events()):
-            r = self._event_reaction(rng, event.t, event.label, e)
+            r = self._event_reaction(seed, event.step + 1, event.t, event.label, e)
             if r is not None:
                 out.append(r)
-        for miss in timeline.near_misses:
-            r = self._near_miss_reaction(rng, miss.t)
+        for step, j, miss in _near_miss_keys(timeline):
+            r = self._near_miss_reaction(seed, step, j, miss.t)
             if r is not None:
                 out.append(r)
-        start, end = timeline.start - timeline.clock_offset, timeline.end + 4.0
-        out.extend(self._idle_reactions(rng, start, end))
+        frames = _frame_count(timeline, self.model.fps, tail)
+        last_block = math.floor(((frames - 1) / self.model.fps) / BLOCK_SECONDS)
+        for b in range(last_block + 1):
+            for r in _Background(self, seed, b).idle:
+                out.append(dataclasses.replace(r, onset=r.onset - offset))
         return out
 
     def _event_reaction(
-        self, rng: np.random.Generator, t: float, label: int, event: int | None
+        self, seed: int, step: int, t: float, label: int, event: int | None
     ) -> Reaction | None:
-        """The reaction to a reward event of class ``label`` shown at ``t``, or None."""
+        """The reaction to the reward event of class ``label`` shown at ``t`` in step ``step``
+        (its key), or None."""
         m, p = self.model, self.params
+        rng = _keyed(p.seed, seed, _EVENT, step)
         if rng.random() >= p.react_prob(m, label):
             return None
         negative = REWARD_CLASSES[label] < 0
         habits = p.gestures_negative if negative else p.gestures_positive
-        # only amused participants draw here, so others' draws stay in their order
         if p.amused and rng.random() < m.amused_prob[label]:
             habits, negative = amused_habits(p), False  # what shows is a positive face
+        onset = t + self._onset(rng)
+        duration = float(rng.uniform(*m.duration_range))
+        intensity = float(m.intensity[label] * rng.uniform(*m.intensity_jitter))
         return Reaction(
-            onset=t + self._onset(rng),
-            duration=float(rng.uniform(*m.duration_range)),
-            intensity=float(m.intensity[label] * rng.uniform(*m.intensity_jitter)),
-            gestures=_gesture_draw(rng, habits),
-            sentiment="negative" if negative else "positive",
-            cause="event", event=event,
+            onset=onset, duration=duration, intensity=intensity,
+            gestures=_gesture_draw(rng, habits), sentiment="negative" if negative else "positive",
+            cause="event", event=event, waves=self._waves(rng, intensity),
         )  # fmt: skip
 
-    def _near_miss_reaction(self, rng: np.random.Generator, t: float) -> Reaction | None:
+    def _near_miss_reaction(self, seed: int, step: int, j: int, t: float) -> Reaction | None:
+        """The reaction to the ``j``-th near miss of step ``step``, shown at ``t``, or None."""
         m, p = self.model, self.params
+        rng = _keyed(p.seed, seed, _NEAR_MISS, step, j)
         if rng.random() >= m.near_miss_react_prob * p.expressiveness:
             return None
         negative = rng.random() < 0.5  # relief or disappointment: no reliable sign
         habits = p.gestures_negative if negative else p.gestures_positive
+        onset = t + float(rng.uniform(-NEAR_MISS_LEAD, NEAR_MISS_LEAD))
+        duration = float(rng.uniform(*m.duration_range))
+        intensity = float(m.near_miss_intensity * rng.uniform(*m.intensity_jitter))
         return Reaction(
-            onset=t + float(rng.uniform(-1.0, 1.0)),
-            duration=float(rng.uniform(*m.duration_range)),
-            intensity=float(m.near_miss_intensity * rng.uniform(*m.intensity_jitter)),
-            gestures=_gesture_draw(rng, habits),
-            sentiment="negative" if negative else "positive",
-            cause="near_miss",
+            onset=onset, duration=duration, intensity=intensity,
+            gestures=_gesture_draw(rng, habits), sentiment="negative" if negative else "positive",
+            cause="near_miss", waves=self._waves(rng, intensity),
         )  # fmt: skip
 
-    def _idle_reactions(self, rng: np.random.Generator, start: float, end: float) -> list[Reaction]:
-        """Idle smiles and brow movements starting within ``[start, end)`` (Poisson)."""
-        m, p = self.model, self.params
-        out = []
-        for gesture, rate in (
-            ("smile", p.idle_smile_per_min),
-            ("eyebrow_raise", m.idle_brow_per_min),
-        ):
-            n = rng.poisson(rate * (end - start) / 60.0)
-            for t in rng.uniform(start, end, size=n):
-                out.append(
-                    Reaction(
-                        float(t),
-                        float(rng.uniform(1.0, 4.0)),
-                        float(rng.uniform(0.2, 0.6)),
-                        (gesture,),
-                        "neutral",
-                        "idle",
-                    )
-                )
-        return out
+    def _waves(self, rng: np.random.Generator, intensity: float) -> tuple[float, ...]:
+        """A reaction's nod and shake (amplitude, frequency), drawn whether it nods or not so
+        that gestures added later never move another draw."""
+        m = self.model
+        gain = min(1.5, intensity / 0.8)
+        nod = (float(rng.uniform(*m.nod_amplitude)) * gain, float(rng.uniform(*m.nod_frequency)))
+        shake = (float(rng.uniform(*m.nod_amplitude)) * gain, float(rng.uniform(*m.nod_frequency)))
+        return (*nod, *shake)
 
     def _onset(self, rng: np.random.Generator) -> float:
         m = self.model
@@ -510,35 +532,132 @@ class SimulatedParticipant:
             return float(rng.uniform(lo, 0.0))
         return float(min(hi, self.params.latency_median * rng.lognormal(0, m.latency_log_sd)))
 
+    @property
+    def lead(self) -> float:
+        """How long before a stimulus its reaction may start (camera seconds): frames rendered
+        less than this behind the newest stimulus may still change."""
+        return max(-self.model.onset_range[0], NEAR_MISS_LEAD)
+
     def watch(self, timeline: Timeline, seed: int = 0, tail: float = 4.0) -> Session:
         """Frames of this participant watching ``timeline``. The camera starts
         ``timeline.clock_offset`` seconds before the game clock's zero and runs ``tail``
         seconds past the last step."""
-        m, p = self.model, self.params
-        rng = np.random.default_rng([p.seed, seed, 0xFACE])
         offset = timeline.clock_offset
-        n = math.ceil((timeline.end + offset + tail) * m.fps)
-        cam = np.arange(n) / m.fps
-        reactions = self.reactions(timeline, rng)
-        # One span covering every frame (the tracking losses over [0, last frame], as always).
-        out = _Renderer(self, rng).render(
-            cam, cam - offset, reactions, (0.0, n * (1.0 / m.fps)), (0.0, cam[-1] if n else 0.0)
-        )
-        frames = FrameStream(
-            np.round(cam, 6),
-            out.success,
-            out.pose,
-            out.au_r,
-            out.au_c,
-            np.arange(1, n + 1),
-            out.confidence,
-            f"simulated:{p.id}",
-        )
-        return Session(frames, out.annotations, reactions, offset)
+        live = self.live(seed=seed, start=0.0)
+        for event in timeline.events():
+            live.event(event.t + offset, event.reward, event.step + 1)
+        for step, j, miss in _near_miss_keys(timeline):
+            live.near_miss(miss.t + offset, step, j)
+        n = _frame_count(timeline, self.model.fps, tail)
+        frames, annotations = live.render_until((n - 1) / self.model.fps)
+        if frames is None:  # a timeline shorter than one frame
+            frames, annotations = _empty_stream(self.params.id), np.zeros((0, len(ANNOTATIONS)))
+        return Session(frames, annotations, self.reactions(timeline, seed, tail), offset)
 
     def live(self, seed: int = 0, start: float = 0.0, informative: bool = True) -> LiveParticipant:
-        """The incremental form of :meth:`watch`, its camera clock starting at ``start``."""
+        """The participant watching live, its camera's first frame at camera time ``start``."""
         return LiveParticipant(self, seed=seed, start=start, informative=informative)
+
+
+NEAR_MISS_LEAD = 1.0
+"""A reaction to a near miss starts up to this many seconds before or after it."""
+
+
+def _frame_count(timeline: Timeline, fps: float, tail: float) -> int:
+    """Frames of a camera that starts ``clock_offset`` before the game clock's zero and runs
+    ``tail`` seconds past the timeline's end."""
+    return math.ceil((timeline.end + timeline.clock_offset + tail) * fps)
+
+
+def _near_miss_keys(timeline: Timeline) -> list[tuple[int, int, Any]]:
+    """``(step, j, near miss)``: the near misses of a timeline keyed as a live participant
+    keys them, by the step (1-based) whose outcome showed it and its order within that step."""
+    times = [s.t for s in timeline.steps]
+    out, seen = [], Counter()
+    for miss in timeline.near_misses:
+        step = bisect.bisect_right(times, miss.t)
+        out.append((step, seen[step], miss))
+        seen[step] += 1
+    return out
+
+
+def _empty_stream(pid: str) -> FrameStream:
+    z = np.zeros((0, 6))
+    return FrameStream(
+        np.zeros(0), np.zeros(0, dtype=bool), z, np.zeros((0, len(AU_R_COLUMNS))),
+        np.zeros((0, len(AU_C_COLUMNS))), np.zeros(0, dtype=int), np.zeros(0),
+        f"simulated:{pid}",
+    )  # fmt: skip
+
+
+class _Background:
+    """What happens in one block of camera time besides reactions to the game: idle smiles
+    and brow movements, blinks, glances away and tracking losses, each starting in the
+    block ``[b, b + 1) * BLOCK_SECONDS`` (Poisson counts, uniform start times)."""
+
+    def __init__(self, person: SimulatedParticipant, seed: int, b: int) -> None:
+        m, p = person.model, person.params
+        rng = _keyed(p.seed, seed, _BLOCK, b)
+        t0 = b * BLOCK_SECONDS
+        minutes = BLOCK_SECONDS / 60.0
+
+        def starts(rate: float) -> np.ndarray:
+            return t0 + rng.uniform(0.0, BLOCK_SECONDS, size=rng.poisson(rate * minutes))
+
+        self.idle: list[Reaction] = []
+        for gesture, rate in (
+            ("smile", p.idle_smile_per_min),
+            ("eyebrow_raise", m.idle_brow_per_min),
+        ):
+            for t in starts(rate):
+                duration, intensity = float(rng.uniform(1.0, 4.0)), float(rng.uniform(0.2, 0.6))
+                self.idle.append(
+                    Reaction(float(t), duration, intensity, (gesture,), "neutral", "idle")
+                )
+        self.blinks = [
+            (float(t), float(rng.uniform(0.1, 0.3)), float(rng.uniform(1.5, 3.5)))
+            for t in starts(p.blink_per_min)
+        ]
+        self.glances = [
+            (float(t), float(rng.uniform(0.8, 2.5)),
+             float(rng.choice([-1, 1]) * rng.uniform(*m.glance_yaw)))
+            for t in starts(m.glance_per_min)
+        ]  # fmt: skip
+        self.losses = [
+            (float(t), float(t + rng.uniform(*m.face_lost_duration)))
+            for t in starts(m.face_lost_per_min)
+        ]
+
+
+def _block_lookback(model: ReactionModel) -> float:
+    """How far back a block's background may still show: its longest idle expression, glance
+    or tracking loss."""
+    return max(4.0, 2.5, model.face_lost_duration[1])
+
+
+class _Noise:
+    """Per-frame noise of frames ``[q * FRAME_BLOCK, (q + 1) * FRAME_BLOCK)``: sensor noise of
+    pose and AUs, the drift's kicks, the presence classifier's disagreement, the confidence,
+    and (``lost_frame_garbage``) what OpenFace leaves on lost frames."""
+
+    def __init__(self, person: SimulatedParticipant, seed: int, q: int) -> None:
+        m = person.model
+        rng = _keyed(person.params.seed, seed, _FRAMES, q)
+        n = FRAME_BLOCK
+        self.drift = rng.standard_normal((n, 6))
+        self.rotation = rng.standard_normal((n, 3))
+        self.translation = rng.standard_normal((n, 3))
+        self.au = rng.standard_normal((n, len(AU_R_COLUMNS)))
+        self.presence = rng.standard_normal((n, len(AU_C_COLUMNS)))
+        self.au28 = rng.random(n)
+        self.confidence = rng.uniform(0.88, 0.98, n)
+        if m.lost_frame_garbage:
+            self.junk = rng.random(n) < 0.5
+            n_values = 6 + len(AU_R_COLUMNS) + len(AU_C_COLUMNS)
+            self.garbage = np.zeros((n, n_values))
+            self.garbage[:, :3] = rng.choice([-2e7, 2e7], (n, 3)) * rng.random((n, 3))
+            self.garbage[:, 3:6] = rng.uniform(-50.0, 50.0, (n, 3))
+            self.garbage[:, 6:] = rng.uniform(-3.0, 9.0, (n, n_values - 6))
 
 
 @dataclass(frozen=True, eq=False)
@@ -552,40 +671,55 @@ class _Rendered:
 
 
 class _Renderer:
-    """Reactions -> OpenFace-like frames, one span of frames at a time.
+    """Reactions -> OpenFace-like frames, any range of frames at a time, with the same numbers
+    however the frames are cut into ranges: the background and the noise come from keyed
+    blocks (kept while they can still show), and the slow head drift, an Ornstein-Uhlenbeck
+    process, is carried from one frame to the next in frame order."""
 
-    ``watch`` renders a whole timeline as one span; :class:`LiveParticipant` renders span after
-    span as the camera clock advances. What outlives a span is kept here: the background
-    episodes (blinks, glances) and tracking losses, drawn span by span as Poisson processes
-    (so their statistics do not depend on how time is cut), each head nod's amplitude and
-    frequency (drawn when the nod first shows), and the state of the slow head drift.
-    """
+    def __init__(self, person: SimulatedParticipant, seed: int) -> None:
+        self.person, self.seed = person, seed
+        self.model, self.params = person.model, person.params
+        self._blocks: dict[int, _Background] = {}
+        self._noise: dict[int, _Noise] = {}
+        self._drift: np.ndarray | None = None  # the drift of the last frame rendered
 
-    def __init__(self, person: SimulatedParticipant, rng: np.random.Generator) -> None:
-        self.model, self.params, self.rng = person.model, person.params, rng
-        self.episodes: list[tuple[str, float, float, float]] = []  # kind, start, length, gain
-        self.losses: list[tuple[float, float]] = []  # start, end (camera clock)
-        self.waves: dict[tuple[Reaction, str], tuple[float, float]] = {}
-        self.drift: np.ndarray | None = None  # the drift of the last frame rendered
+    def _background(self, t0: float, t1: float) -> list[_Background]:
+        lo = math.floor((t0 - _block_lookback(self.model)) / BLOCK_SECONDS)
+        hi = math.floor(t1 / BLOCK_SECONDS)
+        for b in [b for b in self._blocks if b < lo]:  # can no longer show
+            del self._blocks[b]
+        for b in range(lo, hi + 1):
+            if b not in self._blocks:
+                self._blocks[b] = _Background(self.person, self.seed, b)
+        return [self._blocks[b] for b in range(lo, hi + 1)]
 
-    def render(
-        self,
-        cam: np.ndarray,
-        react_t: np.ndarray,
-        reactions: list[Reaction],
-        span: tuple[float, float],
-        loss_span: tuple[float, float],
-    ) -> _Rendered:
-        """Frames at camera times ``cam`` (``react_t``: the same instants on the reactions'
-        clock). New blinks and glances start within ``span``, new tracking losses within
-        ``loss_span``: give consecutive spans for consecutive calls."""
-        m, p, rng = self.model, self.params, self.rng
-        n = len(cam)
+    def _frame_noise(self, k: np.ndarray) -> dict[str, np.ndarray]:
+        q0, q1 = int(k[0]) // FRAME_BLOCK, int(k[-1]) // FRAME_BLOCK
+        for q in [q for q in self._noise if q < q0]:
+            del self._noise[q]
+        for q in range(q0, q1 + 1):
+            if q not in self._noise:
+                self._noise[q] = _Noise(self.person, self.seed, q)
+        names = [n for n in vars(self._noise[q0]) if not n.startswith("_")]
+        out = {}
+        for name in names:
+            whole = np.concatenate([getattr(self._noise[q], name) for q in range(q0, q1 + 1)])
+            out[name] = whole[k - q0 * FRAME_BLOCK]
+        return out
+
+    def render(self, k: np.ndarray, reactions: list[Reaction]) -> _Rendered:
+        """Frames ``k`` (consecutive indices; camera time ``k / fps``), following the frames
+        rendered before them, with ``reactions`` (camera clock) showing."""
+        m, p = self.model, self.params
+        n, fps = len(k), m.fps
+        cam = k / fps
+        blocks = self._background(float(cam[0]), float(cam[-1]))
+        noise = self._frame_noise(k)
         au = np.tile(np.array(p.au_rest), (n, 1))
         pose = np.tile(np.array(p.pose_rest), (n, 1))
         ann = np.zeros((n, len(ANNOTATIONS)))
-        for r in reactions:
-            env = _envelope(react_t, r.onset, r.duration)
+        for r in [*reactions, *(r for b in blocks for r in b.idle)]:
+            env = _envelope(cam, r.onset, r.duration)
             active = env > 0
             if not active.any():
                 continue
@@ -595,139 +729,93 @@ class _Renderer:
                     for col, gain in _GESTURE_AUS[g].items():
                         au[:, _R[col]] += gain * r.intensity * env
                 elif g in ("head_nod", "head_shake"):
-                    amp, freq = self._wave(r, g)
-                    wave = amp * np.sin(2 * np.pi * freq * (react_t - r.onset)) * env
+                    amp, freq = r.waves[:2] if g == "head_nod" else r.waves[2:]
+                    wave = amp * np.sin(2 * np.pi * freq * (cam - r.onset)) * env
                     pose[:, 3 if g == "head_nod" else 4] += wave
             ann[active, len(GESTURES) + SENTIMENTS.index(r.sentiment)] = 1.0
             if "eye_roll" in r.gestures:
                 pose[:, 3] -= 0.05 * r.intensity * env  # a small upward tilt with the roll
         ann[:, -1] = np.where(ann[:, len(GESTURES) : -1].any(axis=1), 0.0, 1.0)
-
-        self._background(cam, span, au, pose)
-        au_r = np.clip(au + rng.normal(0, m.au_noise * p.noise_scale, au.shape), 0.0, 5.0)
+        for b in blocks:
+            for t, d, gain in b.blinks:
+                au[:, _R["AU45_r"]] += gain * _envelope(cam, t, d)
+            for t, d, gain in b.glances:
+                pose[:, 4] += gain * _envelope(cam, t, d)
+        pose += self._drift_of(noise["drift"])
+        s = p.noise_scale
+        pose[:, 3:] += noise["rotation"] * (m.rotation_noise * s)
+        pose[:, :3] += noise["translation"] * (m.translation_noise * s)
+        au_r = np.clip(au + noise["au"] * (m.au_noise * s), 0.0, 5.0)
         au_r = np.round(au_r, 2)
-        au_c = self._presence(au_r)
-        success = self._tracking(cam, loss_span)
+        au_c = self._presence(au_r, noise)
+        success = np.ones(n, dtype=bool)
+        for b in blocks:
+            for start, end in b.losses:
+                success[(cam >= start) & (cam < end)] = False
         pose[:, :3] = np.round(pose[:, :3], 1)  # OpenFace writes mm with 1 decimal
         pose[:, 3:] = np.round(pose[:, 3:], 3)  # and radians with 3
         pose[~success] = np.nan
         au_r[~success] = np.nan
         au_c[~success] = np.nan
-        confidence = np.where(success, np.round(rng.uniform(0.88, 0.98, n), 2), 0.0)
+        confidence = np.where(success, np.round(noise["confidence"], 2), 0.0)
         if m.lost_frame_garbage and not success.all():
-            _fill_garbage(rng, ~success, pose, au_r, au_c)
+            lost = ~success
+            values = np.where(noise["junk"][lost, None], noise["garbage"][lost], 0.0)
+            a, c = pose.shape[1], pose.shape[1] + au_r.shape[1]
+            pose[lost], au_r[lost], au_c[lost] = values[:, :a], values[:, a:c], values[:, c:]
         return _Rendered(pose, au_r, au_c, success, confidence, ann)
 
-    def _wave(self, r: Reaction, gesture: str) -> tuple[float, float]:
-        """Amplitude and frequency of a reaction's nod or shake, drawn when it first shows."""
-        key = (r, gesture)
-        if key not in self.waves:
-            m = self.model
-            amp = self.rng.uniform(*m.nod_amplitude) * min(1.5, r.intensity / 0.8)
-            self.waves[key] = (amp, self.rng.uniform(*m.nod_frequency))
-        return self.waves[key]
-
-    def forget(self, before: float, ended: list[Reaction]) -> None:
-        """Drop what cannot show in frames at or after camera time ``before``."""
-        self.episodes = [e for e in self.episodes if e[1] + e[2] > before]
-        self.losses = [loss for loss in self.losses if loss[1] > before]
-        for r in ended:
-            for g in ("head_nod", "head_shake"):
-                self.waves.pop((r, g), None)
-
-    def _background(self, cam, span: tuple[float, float], au, pose) -> None:
-        m, p, rng = self.model, self.params, self.rng
-        n, dt = len(cam), 1.0 / m.fps
-        t0, t1 = span
-        for _ in range(rng.poisson(p.blink_per_min * (t1 - t0) / 60.0)):
-            t, d = rng.uniform(t0, t1), rng.uniform(0.1, 0.3)
-            self.episodes.append(("blink", t, d, rng.uniform(1.5, 3.5)))
-        for _ in range(rng.poisson(m.glance_per_min * (t1 - t0) / 60.0)):
-            t, d = rng.uniform(t0, t1), rng.uniform(0.8, 2.5)
-            self.episodes.append(("glance", t, d, rng.choice([-1, 1]) * rng.uniform(*m.glance_yaw)))
-        for kind, t, d, gain in self.episodes:
-            if kind == "blink":
-                au[:, _R["AU45_r"]] += gain * _envelope(cam, t, d)
-            else:
-                pose[:, 4] += gain * _envelope(cam, t, d)
-        if n == 0:
-            return
-        # slow drift: an Ornstein-Uhlenbeck process per rotation, scaled for translations
-        a = math.exp(-dt / m.drift_tau)
+    def _drift_of(self, kicks: np.ndarray) -> np.ndarray:
+        """The slow drift of the head pose over the frames whose kicks are given: an
+        Ornstein-Uhlenbeck process per rotation (scaled for the translations: leaning moves
+        the head too), starting from its stationary distribution at the first frame."""
+        m = self.model
+        a = math.exp(-1.0 / (m.fps * m.drift_tau))
         kick = m.drift_sd * math.sqrt(1 - a * a)
-        noise = rng.normal(0, 1, (n, 6)) * kick
-        drift = np.zeros((n, 6))
-        if self.drift is None:
-            drift[0] = rng.normal(0, m.drift_sd, 6)  # the stationary distribution
-        else:
-            drift[0] = a * self.drift + noise[0]
-        for i in range(1, n):
-            drift[i] = a * drift[i - 1] + noise[i]
-        self.drift = drift[-1].copy()
-        drift[:, :3] *= 400.0  # ~mm per rad: leaning moves the head too
-        pose += drift
-        s = p.noise_scale
-        pose[:, 3:] += rng.normal(0, m.rotation_noise * s, (n, 3))
-        pose[:, :3] += rng.normal(0, m.translation_noise * s, (n, 3))
+        drift = np.zeros_like(kicks)
+        prev = self._drift
+        for i in range(len(kicks)):
+            if prev is None:
+                start = _keyed(self.params.seed, self.seed, _DRIFT).standard_normal(6)
+                drift[i] = m.drift_sd * start
+            else:
+                drift[i] = a * prev + kick * kicks[i]
+            prev = drift[i]
+        self._drift = prev.copy()
+        out = drift.copy()
+        out[:, :3] *= 400.0  # ~mm per rad
+        return out
 
-    def _presence(self, au_r: np.ndarray) -> np.ndarray:
-        rng = self.rng
-        n = len(au_r)
-        au_c = np.zeros((n, len(AU_C_COLUMNS)))
+    @staticmethod
+    def _presence(au_r: np.ndarray, noise: dict[str, np.ndarray]) -> np.ndarray:
+        au_c = np.zeros((len(au_r), len(AU_C_COLUMNS)))
         for j, col in enumerate(AU_C_COLUMNS):
             name = col[:-2] + "_r"
             if name in _R:
                 # the presence classifier is separate from the intensity regressor in OpenFace:
                 # it agrees with it mostly, not always
-                au_c[:, j] = (au_r[:, _R[name]] + rng.normal(0, 0.35, n)) > 1.0
+                au_c[:, j] = (au_r[:, _R[name]] + 0.35 * noise["presence"][:, j]) > 1.0
             else:  # AU28 (lip suck) has presence only
-                au_c[:, j] = rng.random(n) < 0.02
+                au_c[:, j] = noise["au28"] < 0.02
         return au_c
-
-    def _tracking(self, cam: np.ndarray, span: tuple[float, float]) -> np.ndarray:
-        m, rng = self.model, self.rng
-        t0, t1 = span
-        for _ in range(rng.poisson(m.face_lost_per_min * (t1 - t0) / 60.0)):
-            t = rng.uniform(t0, t1)
-            self.losses.append((t, t + rng.uniform(*m.face_lost_duration)))
-        success = np.ones(len(cam), dtype=bool)
-        for start, end in self.losses:
-            success[(cam >= start) & (cam < end)] = False
-        return success
-
-
-def _fill_garbage(rng: np.random.Generator, lost: np.ndarray, pose, au_r, au_c) -> None:
-    """Lost frames as OpenFace leaves them: all zeros, or junk (a head 20 km away, rotations
-    of many turns, intensities and presences out of their ranges), both finite."""
-    n = int(lost.sum())
-    junk = rng.random(n) < 0.5
-    values = np.zeros((n, pose.shape[1] + au_r.shape[1] + au_c.shape[1]))
-    k = int(junk.sum())
-    values[junk, :3] = rng.choice([-2e7, 2e7], (k, 3)) * rng.random((k, 3))
-    values[junk, 3:6] = rng.uniform(-50.0, 50.0, (k, 3))
-    values[junk, 6:] = rng.uniform(-3.0, 9.0, (k, values.shape[1] - 6))
-    a, b = pose.shape[1], pose.shape[1] + au_r.shape[1]
-    pose[lost], au_r[lost], au_c[lost] = values[:, :a], values[:, a:b], values[:, b:]
 
 
 class LiveParticipant:
-    """A simulated participant watching live: the incremental form of ``watch``.
+    """A simulated participant watching live: told of what appears on screen as it appears
+    (:meth:`event`, :meth:`near_miss`, camera clock), rendering frames on demand up to a
+    camera time (:meth:`frames_until`), at ``k / fps`` for whole ``k`` from ``start`` on.
 
-    Events are announced as they appear on screen (:meth:`event`, camera clock) and frames are
-    rendered on demand up to a camera time (:meth:`frames_until`), at ``k / fps`` for whole
-    ``k``. Reactions, their onsets and gestures, the background (blinks, glances, drift,
-    noise) and tracking losses are drawn as ``watch`` draws them, so frames are statistically
-    the same as ``watch`` on the same timeline, with one difference that a live viewer cannot
-    avoid: frames already rendered never change. A reaction whose onset falls before the
-    rendered horizon (an anticipated one, which in ``watch`` may start up to
-    ``-onset_range[0]`` = 2.8 s before its event, or any reaction to an event announced late)
-    shows from the horizon on, its earlier part lost. Rendering with a lag of at least 2.8 s
-    behind the announcements removes the difference; reactions after their event (80% of
-    them, starting ~0.6 s after it) are whole with any lag longer than the announcement delay.
+    Every reaction, every idle expression and all the noise come from generators keyed by
+    what they are for (the event's step, the block of camera time), so the frames are exactly
+    those of :meth:`SimulatedParticipant.watch` on the same timeline - provided that frames
+    are rendered at least :attr:`SimulatedParticipant.lead` (2.8 s) behind the newest
+    stimulus: a reaction may start that long before its event (the viewer sees the taxi
+    heading for it), and frames already rendered never change. A reaction whose onset falls
+    before the rendered horizon shows from the horizon on; :attr:`clipped` counts them.
 
     ``informative=False`` is the control condition (``--source flat``): each event gets the
-    reaction ``watch`` would draw for a reward class drawn uniformly at random, whatever the
-    event's class. Its reactions come at events with the usual timing, rate and gestures
+    reaction to a reward class drawn uniformly at random (keyed by the event's step), whatever
+    the event's class. Its reactions come at events with the usual timing, rate and gestures
     (those of the three classes pooled), but carry no information about the reward.
     """
 
@@ -740,14 +828,14 @@ class LiveParticipant:
     ) -> None:
         if not math.isfinite(start):
             raise ValueError(f"start must be a finite camera time, got {start!r}")
-        self.person, self.informative = person, informative
+        self.person, self.seed, self.informative = person, int(seed), informative
         self.fps = person.model.fps
-        self.rng = np.random.default_rng([person.params.seed, seed, 0x11FE])
-        self._renderer = _Renderer(person, self.rng)
+        self._renderer = _Renderer(person, self.seed)
         self._first = self._next = math.ceil(start * self.fps - 1e-9)  # next frame: k / fps
         self._active: list[Reaction] = []
         self.reactions: list[Reaction] = []  # every reaction drawn, camera clock
         self.events = 0
+        self.clipped = 0  # reactions announced after their onset was rendered
 
     @property
     def horizon(self) -> float:
@@ -756,40 +844,45 @@ class LiveParticipant:
 
     def _add(self, r: Reaction | None) -> Reaction | None:
         if r is not None:
+            if r.onset < self.horizon:
+                self.clipped += 1
             self._active.append(r)
             self.reactions.append(r)
         return r
 
-    def event(self, t: float, reward: float) -> Reaction | None:
-        """A reward event on screen at camera time ``t``: the reaction drawn, or None.
-        Raises TimelineError for a reward outside ``REWARD_CLASSES``."""
+    def event(self, t: float, reward: float, step: int) -> Reaction | None:
+        """The reward event of step ``step`` (its key) on screen at camera time ``t``: the
+        reaction drawn, or None. Raises TimelineError for a reward outside REWARD_CLASSES."""
         label = reward_class(reward)
         if not self.informative:
-            label = int(self.rng.integers(len(REWARD_CLASSES)))
+            label = int(_keyed(self.person.params.seed, self.seed, _FLAT, step).integers(3))
         e, self.events = self.events, self.events + 1
-        return self._add(self.person._event_reaction(self.rng, float(t), label, e))
+        return self._add(self.person._event_reaction(self.seed, step, float(t), label, e))
 
-    def near_miss(self, t: float) -> Reaction | None:
-        """The taxi passed right by an object at camera time ``t``."""
-        return self._add(self.person._near_miss_reaction(self.rng, float(t)))
+    def near_miss(self, t: float, step: int, j: int = 0) -> Reaction | None:
+        """The ``j``-th near miss shown by step ``step``'s outcome, at camera time ``t``."""
+        return self._add(self.person._near_miss_reaction(self.seed, step, j, float(t)))
+
+    def skip_to(self, t: float) -> None:
+        """Render nothing before camera time ``t``: the next frame is the first at or after
+        it (a participant who joins a session late)."""
+        self._next = max(self._next, math.ceil(t * self.fps - 1e-9))
 
     def frames_until(self, t: float) -> FrameStream | None:
         """The frames with camera time <= ``t`` not rendered yet (None if there are none)."""
+        return self.render_until(t)[0]
+
+    def render_until(self, t: float) -> tuple[FrameStream | None, np.ndarray]:
+        """:meth:`frames_until` and the frames' gesture annotations ``(N, 10)``."""
         k1 = math.floor(t * self.fps + 1e-9) + 1
         if k1 <= self._next:
-            return None
+            return None, np.zeros((0, len(ANNOTATIONS)))
         k = np.arange(self._next, k1)
         cam = k / self.fps
-        span = (self._next / self.fps, k1 / self.fps)
-        for r in self.person._idle_reactions(self.rng, *span):
-            self._add(r)
-        out = self._renderer.render(cam, cam, self._active, span, span)
+        out = self._renderer.render(k, self._active)
         self._next = k1
-        ended = [r for r in self._active if r.onset + r.duration <= span[1]]
-        if ended:
-            self._active = [r for r in self._active if r.onset + r.duration > span[1]]
-        self._renderer.forget(span[1], ended)
-        return FrameStream(
+        self._active = [r for r in self._active if r.onset + r.duration > self.horizon]
+        stream = FrameStream(
             np.round(cam, 6),
             out.success,
             out.pose,
@@ -799,6 +892,7 @@ class LiveParticipant:
             out.confidence,
             f"simulated:{self.person.params.id}",
         )
+        return stream, out.annotations
 
 
 def reaction_log_likelihoods(

@@ -5,9 +5,9 @@ A live session's reaction node reads frames from a :class:`FrameSource` chosen w
 
 ``sim`` (default)
     A simulated participant (:class:`reaction.simulator.LiveParticipant`) drawn with
-    ``draw_participant(ReactionModel(), seed)``, reacting to the reward steps it is shown and
-    to nothing else. Its camera clock starts at a random origin, so the clock offset must
-    really be measured.
+    ``draw_participant(ReactionModel(), seed)``, reacting to the reward events and near misses
+    it is shown and to nothing else, exactly as ``SimulatedParticipant.watch`` would to the
+    same timeline.
 ``flat``
     The control condition: a simulated participant whose reactions carry no information
     (each event gets the reaction to a reward class drawn at random).
@@ -28,9 +28,14 @@ A live session's reaction node reads frames from a :class:`FrameSource` chosen w
 
 Sources know nothing of the bus or the game: they are told of stimuli (:class:`Stimulus`:
 what appeared on screen, already converted to the camera clock) and asked for frames up to a
-camera time. Errors a user can fix (a missing file, a binary that is not executable, a
-malformed CSV) are :class:`SourceError` (or :class:`~reaction.openface.OpenFaceError`), whose
-message starts with the option or the file.
+camera time. A source that can follow the game clock exactly (a simulation, a recording) says
+so with ``lockstep_offset`` (its camera clock minus the game clock when it does); a webcam
+cannot (None). ``lead`` is how far behind the newest stimulus its frames must stay to be
+final (a simulated participant may react before an event; 0 for the others).
+
+Errors a user can fix (a missing file, a binary that is not executable, a malformed CSV) are
+:class:`SourceError` (or :class:`~reaction.openface.OpenFaceError`), whose message starts with
+the option or the file.
 """
 
 from __future__ import annotations
@@ -77,13 +82,18 @@ class SourceError(ValueError):
 
 @dataclass(frozen=True)
 class Stimulus:
-    """Something the participant saw: a reward step's outcome on screen at ``game_t`` (game
-    clock), i.e. at ``camera_t`` on the camera clock (converted with the measured offset)."""
+    """Something the participant saw, in step ``step``'s outcome on screen at ``game_t`` (game
+    clock), i.e. at ``camera_t`` on the camera clock: a reward event (``kind="event"``, with
+    its reward) or the ``index``-th near miss of that step (``kind="near_miss"``: the taxi
+    passed right by an object without taking it)."""
 
     camera_t: float
     game_t: float
     reward: float
     object: str | None = None
+    step: int = 0
+    kind: str = "event"
+    index: int = 0
 
 
 class FrameSource(Protocol):
@@ -109,6 +119,17 @@ class FrameSource(Protocol):
 
     def describe(self) -> str:
         """One line for the logs."""
+        ...
+
+    @property
+    def lockstep_offset(self) -> float | None:
+        """Camera clock minus game clock when the source follows the game clock exactly (a
+        lockstep session), or None if it cannot (a webcam runs in real time)."""
+        ...
+
+    @property
+    def lead(self) -> float:
+        """Camera seconds its frames must trail the newest stimulus to be final."""
         ...
 
 
@@ -236,12 +257,16 @@ def open_source(
     time_scale: float = 1.0,
     device: int = 0,
     out_dir: str | os.PathLike[str] | None = None,
+    camera_offset: float | None = None,
 ) -> FrameSource:
     """A started source for ``spec`` (close it). ``seed`` seeds the session (the camera
-    origin, the noise); ``participant_seed`` (default ``seed``) draws the simulated person;
-    ``device`` and ``out_dir`` are OpenFace's webcam and output folder (``camera:N`` names its
-    own device). Raises SourceError (or OpenFaceError for a replay file that is not an OpenFace
-    CSV)."""
+    offset, the reactions, the noise); ``participant_seed`` (default ``seed``) draws the
+    simulated person; ``camera_offset`` sets a simulated camera's lead on the game clock
+    (default: drawn from ``seed``); ``device`` and ``out_dir`` are OpenFace's webcam and output
+    folder (``camera:N`` names its own device). Raises SourceError (or OpenFaceError for a
+    replay file that is not an OpenFace CSV)."""
+    if camera_offset is not None and spec.kind not in ("sim", "flat"):
+        raise SourceError(f"--camera-offset: only for a simulated camera, not --source {spec}")
     if spec.kind in ("sim", "flat"):
         return SimSource(
             seed=seed,
@@ -249,6 +274,7 @@ def open_source(
             fps=fps,
             time_scale=time_scale,
             informative=spec.kind == "sim",
+            offset=camera_offset,
         )
     if spec.kind == "replay":
         assert spec.path is not None
@@ -274,8 +300,10 @@ def open_source(
 class SimSource:
     """``sim`` and ``flat``: a simulated participant reacting live to the stimuli it is told of.
 
-    The camera clock is a :class:`CameraClock` at ``time_scale`` with a random
-    origin (drawn from ``seed``); frames come at ``k / fps``."""
+    Its camera films from camera time 0, at ``k / fps``: in real time the clock starts when
+    the source opens (the offset to the game clock must be measured); in a lockstep session
+    camera time is game time plus ``lockstep_offset``, drawn from ``seed`` as a stage-1
+    dataset draws its episodes' offsets (the camera starts that long before the game)."""
 
     def __init__(
         self,
@@ -284,30 +312,53 @@ class SimSource:
         fps: float = FPS,
         time_scale: float = 1.0,
         informative: bool = True,
-        origin: float | None = None,
+        offset: float | None = None,
     ) -> None:
         try:
             model = ReactionModel(fps=float(fps))
         except ValueError as e:
             raise SourceError(f"--fps {fps:g}: {e}") from None
         self.person = SimulatedParticipant(model, seed=participant_seed)
-        if origin is None:  # anywhere in the first hour: the offset has to be measured
-            origin = float(np.random.default_rng([seed, 0xC10C]).uniform(10.0, 3600.0))
-        self.clock = CameraClock(time_scale, origin=origin)
-        self.live = self.person.live(seed=seed, start=origin, informative=informative)
+        if offset is None:
+            offset = float(np.round(np.random.default_rng([seed, 0xC10C]).uniform(0.5, 3.0), 3))
+        self._offset = float(offset)
+        self.clock = CameraClock(time_scale)
+        self.live = self.person.live(seed=seed, start=0.0, informative=informative)
         self.kind = "sim" if informative else "flat"
         self.participant_seed = participant_seed
 
+    @property
+    def lockstep_offset(self) -> float:
+        return self._offset
+
+    @property
+    def lead(self) -> float:
+        return self.person.lead
+
     def now(self) -> float:
         return self.clock.now()
+
+    def skip_to(self, camera_t: float) -> None:
+        """Start filming at ``camera_t`` (a source joining a session late renders nothing of
+        what it missed)."""
+        self.live.skip_to(camera_t)
 
     def frames_until(self, camera_t: float) -> list[Frame]:
         stream = self.live.frames_until(camera_t)
         return [] if stream is None else list(stream.frames())
 
     def on_stimulus(self, stimulus: Stimulus) -> None:
-        """React to a reward step (raises TimelineError for a reward outside -5, -1, +6)."""
-        self.live.event(stimulus.camera_t, stimulus.reward)
+        """React to a reward event or a near miss (raises TimelineError for a reward outside
+        -5, -1, +6)."""
+        if stimulus.kind == "near_miss":
+            self.live.near_miss(stimulus.camera_t, stimulus.step, stimulus.index)
+        else:
+            self.live.event(stimulus.camera_t, stimulus.reward, stimulus.step)
+
+    @property
+    def clipped(self) -> int:
+        """Reactions that began before the frames rendered when they were announced."""
+        return self.live.clipped
 
     def close(self) -> None:
         pass
@@ -316,7 +367,8 @@ class SimSource:
         what = "reactions carry no information, a control" if self.kind == "flat" else "live"
         return (
             f"{self.kind}: simulated participant seed {self.participant_seed} ({what}),"
-            f" {self.person.model.fps:g} fps, camera clock from {self.clock.origin:.3f} s"
+            f" {self.person.model.fps:g} fps, reactions up to {self.lead:g} s before their"
+            f" event"
         )
 
 
@@ -372,6 +424,13 @@ class ReplaySource:
     @property
     def finished(self) -> bool:
         return self._next is None
+
+    @property
+    def lockstep_offset(self) -> float:
+        """In a lockstep session the recording starts with the episode."""
+        return float(self.first)
+
+    lead = 0.0  # a recording does not anticipate
 
     def now(self) -> float:
         return self.clock.now()
@@ -508,6 +567,9 @@ class OpenFaceSource:
 
     def on_stimulus(self, stimulus: Stimulus) -> None:
         pass  # a person in front of the webcam sees the screen themselves
+
+    lockstep_offset = None  # a webcam runs in real time
+    lead = 0.0
 
     def close(self) -> None:
         self._stop.set()
@@ -669,6 +731,9 @@ class CameraSource:
 
     def on_stimulus(self, stimulus: Stimulus) -> None:
         pass  # a person in front of the webcam sees the screen themselves
+
+    lockstep_offset = None  # it runs in real time (a video file at its frame times too)
+    lead = 0.0
 
     def close(self) -> None:
         self._stop.set()

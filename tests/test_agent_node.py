@@ -31,6 +31,7 @@ from app.live.protocol import (
     Keys,
     Offset,
     Prediction,
+    Sync,
     encode,
     encode_frames,
 )
@@ -155,26 +156,30 @@ GARBAGE: dict[str, list[bytes]] = {
         b"",
         b"\xff\xfe\x00 not json",
         b"[1, 2, 3]",
-        json.dumps({"v": 2, "kind": kind}).encode(),  # another version
-        b'{"v": 1, "kind": "%s", "t": NaN}' % kind.encode(),
-        json.dumps({"v": 1, "kind": "clock", "game_t": 1.0}).encode(),  # the wrong kind
+        json.dumps({"v": 1, "kind": kind}).encode(),  # another version
+        b'{"v": 2, "kind": "%s", "t": NaN}' % kind.encode(),
+        json.dumps({"v": 2, "kind": "clock", "game_t": 1.0}).encode(),  # the wrong kind
     ]
-    for kind in ("step", "event", "offset", "end")
+    for kind in ("step", "offset", "sync", "end")
 }
-GARBAGE["frames"] = [b"", b"EMPF\x01\x00\x05\x00short", b"XXXX" + bytes(200), b"\x00" * 7]
+GARBAGE["frames"] = [b"", b"EMPF\x02\x00\x05\x00short", b"XXXX" + bytes(200), b"\x00" * 7]
 
 
-def play(world: World, steps: int, seed: int = 2, garbage_every: int = 0, gap=()):
-    """A lockstep episode: publish Step(k-1), wait for Action(k), then the frames of step k's
-    interval, step k and the previous step's event. Frames are not sent during ``gap``
-    (steps), when the reaction node's token is also gone. Returns (events sent, garbage)."""
+def play(world: World, steps: int, seed: int = 2, garbage_every: int = 0, gap=(), lockstep=False):
+    """An episode played turn by turn: publish Step(k-1), wait for Action(k), then the frames
+    of step k's interval and step k. Frames are not sent during ``gap`` (steps), when the
+    reaction node's token is also gone. ``lockstep``: the steps say so, and each is answered
+    by a Sync after its frames. Returns (the events, as the game has them; garbage sent)."""
     level = load_level(LEVEL)
-    loop = GameLoop(level, steps=steps, period=PERIOD, seed=seed)
+    loop = GameLoop(level, steps=steps, period=PERIOD, seed=seed, lockstep=lockstep)
+    sent_frames = 0
     rng = np.random.default_rng(seed)
     sent_garbage = {k: 0 for k in GARBAGE}
     events = []
     world.put("offset", encode(Offset(OFFSET, 0.001, 0.0)))
     world.put("step", encode(loop.start()))
+    if lockstep:
+        world.put("sync", encode(Sync(0, OFFSET, 0)))
     for k in range(1, steps + 1):
         action = world.wait_action(k)
         assert loop.offer(action, arrived=loop.deadline(k)) == "accepted"
@@ -191,20 +196,23 @@ def play(world: World, steps: int, seed: int = 2, garbage_every: int = 0, gap=()
             frames = face_frames(loop.due(k - 1) + OFFSET, loop.due(k) + OFFSET, rng)
             for i in range(0, len(frames), 7):  # a few frames a message
                 world.put("frames", encode_frames(frames[i : i + 7]))
+            sent_frames += len(frames)
         out = loop.advance(loop.due(k))
         if out.event is not None:
-            world.put("event", encode(out.event))
-            events.append(out.event)
+            events.append(out.event)  # not sent: the agent reads its events off the steps
         world.put("step", encode(out.step))
+        if lockstep:
+            world.put("sync", encode(Sync(k, loop.due(k) + OFFSET, sent_frames)))
     world.wait_action(steps + 1)  # the last step is answered too
     event, end = loop.finish(loop.due(steps) + PERIOD)
     if event is not None:
-        world.put("event", encode(event))
         events.append(event)
     tail = face_frames(loop.due(steps) + OFFSET, loop.due(steps) + OFFSET + 3.0, rng)
     for i in range(0, len(tail), 7):
         world.put("frames", encode_frames(tail[i : i + 7]))
     world.put("end", encode(end))
+    if lockstep:
+        world.put("sync", encode(Sync(steps, loop.due(steps) + 3.0, sent_frames + len(tail), True)))
     return events, sent_garbage
 
 
@@ -401,3 +409,84 @@ def test_errors_come_before_the_session_opens(tmp_path, monkeypatch):
     for bad in (["--policy", "greedy"], ["--anchors", "peak"], ["--end-grace", "-1"]):
         with pytest.raises(SystemExit):
             p.parse_args(bad)
+
+
+# --- lockstep and what the agent may read --------------------------------------------------
+
+
+@pytest.fixture
+def lockstep_node(model):
+    """An agent node in a thread on a fake World, the frame source's token up."""
+    session = f"agent-lock-{os.getpid()}-{time.monotonic_ns()}"
+    world = World(session)
+    log = io.StringIO()
+    learner = OnlineLearner(model, LEVEL, None, seed=1)
+    bus = BusConfig(connect=(f"tcp/127.0.0.1:{world.port}",))
+    node = agent_node.AgentNode(learner, Keys(session), bus, time_scale=20, log=log,
+                                sync_timeout=2.0)  # fmt: skip
+    world.reaction_up()
+    thread, result = start(node.run)
+    try:
+        world.wait_agent()
+        yield world, node, log, thread, result
+    finally:
+        node.stop()
+        thread.join(5)
+        world.close()
+
+
+def test_a_lockstep_answer_waits_for_the_sync_and_its_frames(lockstep_node):
+    world, node, _, _, _ = lockstep_node
+    loop = GameLoop(load_level(LEVEL), steps=5, seed=0, lockstep=True)
+    world.put("offset", encode(Offset(OFFSET, 0.0, 0.0)))
+    world.put("step", encode(loop.start()))
+    frames = face_frames(OFFSET - 1.0, OFFSET, np.random.default_rng(0))
+    world.put("frames", encode_frames(frames[:10]))
+    world.put("sync", encode(Sync(0, OFFSET, len(frames))))  # counts frames still to come
+    assert not world.wait_for(lambda: 1 in world.actions, timeout=0.5)
+    world.put("frames", encode_frames(frames[10:]))
+    assert world.wait_action(1).step == 1  # now every frame the sync counts is in
+    assert node.unsynced == 0
+
+
+def test_a_lockstep_episode_gets_one_belief_per_decision(lockstep_node):
+    world, node, log, thread, result = lockstep_node
+    events, _ = play(world, steps=25, lockstep=True)
+    thread.join(TIMEOUT)
+    assert not thread.is_alive() and result == [0], result
+    assert sorted(world.actions) == list(range(1, 27)) and node.unsynced == 0
+    assert world.wait_for(lambda: world.beliefs and world.beliefs[-1].step == 25)
+    with world.cond:
+        beliefs, preds = list(world.beliefs), list(world.predictions)
+    # one per step answered and the final one: what each holds cannot depend on arrival times
+    assert [b.step for b in beliefs] == [*range(26), 25]
+    assert sorted(p.step for p in preds) == [e.step for e in events]
+    assert all(p.late_steps == 0 for p in preds)
+    assert "lockstep, 0 decisions without their sync" in log.getvalue()
+
+
+def test_a_frame_source_that_sends_no_sync_is_waited_for_once(lockstep_node):
+    world, node, log, _, _ = lockstep_node
+    loop = GameLoop(load_level(LEVEL), steps=5, seed=0, lockstep=True)
+    world.put("step", encode(loop.start()))
+    began = time.monotonic()
+    world.wait_action(1)
+    assert time.monotonic() - began >= 2.0  # the timeout
+    assert node.unsynced == 1 and "no frame source sent a sync" in log.getvalue()
+    loop.offer(world.actions[1], 0.0)
+    world.put("step", encode(loop.advance(0.75).step))
+    began = time.monotonic()
+    world.wait_action(2)  # not waited for again
+    assert time.monotonic() - began < 1.5
+
+
+def test_the_agent_subscribes_to_nothing_of_the_participants_side(lockstep_node):
+    world, *_ = lockstep_node
+    assert "screen" not in agent_node.SUBSCRIBED and "event" not in agent_node.SUBSCRIBED
+    # with the agent up and subscribed to its topics, nothing matches the screen's key
+    pub = world.pubs.publisher(world.keys.screen)
+    step = world.pubs.publisher(world.keys.step)
+    deadline = time.monotonic() + 5.0
+    while not step.matching_status.matching and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert step.matching_status.matching and not pub.matching_status.matching

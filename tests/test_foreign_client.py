@@ -113,11 +113,11 @@ class Face:
 
 
 def frames_payload(rows: np.ndarray) -> bytes:
-    return HEADER.pack(b"EMPF", 1, len(rows)) + rows.tobytes()
+    return HEADER.pack(b"EMPF", 2, len(rows)) + rows.tobytes()
 
 
 def message(kind: str, **fields) -> bytes:
-    return json.dumps({"v": 1, "kind": kind, **fields}, allow_nan=False).encode()
+    return json.dumps({"v": 2, "kind": kind, **fields}, allow_nan=False).encode()
 
 
 class FrameSource:
@@ -136,13 +136,15 @@ class FrameSource:
         self.offset: float | None = None
         self.ended = threading.Event()
         self.steps: list[dict] = []
+        self.screens: list[dict] = []
         self.predictions: list[dict] = []
         self.beliefs: list[dict] = []
         self.frames_sent = 0
         s = self.session
         self.token = s.liveliness().declare_token(self.key("alive/reaction"))
         self.subs = [
-            s.declare_subscriber(self.key("game/step"), self._on_step),
+            s.declare_subscriber(self.key("game/step"), self._collect(self.steps)),
+            s.declare_subscriber(self.key("screen/step"), self._on_screen),
             s.declare_subscriber(self.key("game/end"), lambda _: self.ended.set()),
             s.declare_subscriber(self.key("agent/prediction"), self._collect(self.predictions)),
             s.declare_subscriber(self.key("agent/belief"), self._collect(self.beliefs)),
@@ -151,12 +153,12 @@ class FrameSource:
         self.frames_pub = s.declare_publisher(self.key("camera/frames"), congestion_control=block)
         self.offset_pub = s.declare_publisher(self.key("camera/offset"), congestion_control=block)
 
-    def _on_step(self, sample) -> None:
+    def _on_screen(self, sample) -> None:
         with contextlib.suppress(ValueError, KeyError):
-            step = json.loads(sample.payload.to_bytes())
-            self.steps.append(step)
-            if step.get("reward"):  # the participant sees the reward and reacts to it
-                self.face.react(self.camera.now(), float(step["reward"]))
+            screen = json.loads(sample.payload.to_bytes())
+            self.screens.append(screen)
+            if screen.get("reward"):  # the participant sees the reward and reacts to it
+                self.face.react(self.camera.now(), float(screen["reward"]))
 
     @staticmethod
     def _collect(into: list):
@@ -307,8 +309,12 @@ def test_a_foreign_frame_source_feeds_an_external_session(tmp_path):
 
         steps = [s["step"] for s in source.steps]
         assert max(steps) == STEPS, steps[-5:]
-        events = [s for s in source.steps if s.get("reward")]
+        events = [s for s in source.screens if s.get("reward")]
         assert events, "the episode had no reward event"
+        # the steps say what was taken, the screens what it paid: never the agent's to read
+        taken = {s["step"] for s in source.steps if s.get("object")}
+        assert taken == {s["step"] for s in events}
+        assert not any("reward" in s or "earnings" in s for s in source.steps)
         scored = [p for p in source.predictions if p.get("windows", 0) > 0 and p.get("probs")]
         assert scored, f"no prediction used our frames: {source.predictions[:3]}"
         assert len(scored) >= len(events) // 2, (len(scored), len(events))

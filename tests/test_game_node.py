@@ -35,7 +35,7 @@ from app.live.game_loop import (
     state_from_step,
     step_from_state,
 )
-from app.live.protocol import Action, Clock, Decoder, End, Event, Keys, Step, encode
+from app.live.protocol import Action, Clock, Decoder, End, Event, Keys, Screen, Step, encode
 from robotaxi.agents import PlannerAgent
 from robotaxi.env import RobotaxiEnv
 from robotaxi.episode import episode_seeds
@@ -74,7 +74,7 @@ def test_real_states_round_trip_through_step_messages(level_name):
     decoder = Decoder()
     planner = PlannerAgent(level, level.rewards)
     for state in states:
-        msg = step_from_state(state, game_t=state.t * 0.75, wall=1.0, earnings=-3.0)
+        msg = step_from_state(state, game_t=state.t * 0.75, wall=1.0, lockstep=True)
         back = decoder.decode("step", encode(msg))
         assert back == msg
         rebuilt = state_from_step(level, back)
@@ -84,7 +84,7 @@ def test_real_states_round_trip_through_step_messages(level_name):
         assert rebuilt.heading == state.heading
         assert dict(rebuilt.objects) == dict(state.objects)
         assert rebuilt.spawn_counters == (0, 0, 0)  # not on the wire; no planner reads them
-        assert step_from_state(rebuilt, game_t=msg.game_t, wall=1.0, earnings=-3.0) == msg
+        assert step_from_state(rebuilt, game_t=msg.game_t, wall=1.0, lockstep=True) == msg
     # what the agent plans from is what the game stepped from
     for state in states[::17]:
         assert planner.act(state_from_step(level, step_from_state(state, game_t=0, wall=0))) == (
@@ -164,14 +164,15 @@ def _planned_actions(seed: int, steps: int) -> tuple[list[int], list[int]]:
 
 
 def _play(loop: GameLoop, actions: list[int], times: list[float]):
-    steps, events = [loop.start(times[0])], []
+    steps, events, screens = [loop.start(times[0])], [], [loop.screen()]
     for k, (a, t) in enumerate(zip(actions, times[1:], strict=False), start=1):
         assert loop.offer(_action(k, a), arrived=times[k - 1] + 0.01) == ACCEPTED
         out = loop.advance(t)
         steps.append(out.step)
+        screens.append(loop.screen())
         if out.event is not None:
             events.append(out.event)
-    return steps, events
+    return steps, events, screens
 
 
 def test_events_end_when_the_next_step_starts_and_end_follows_the_last_step():
@@ -181,19 +182,25 @@ def test_events_end_when_the_next_step_starts_and_end_follows_the_last_step():
     loop = GameLoop(LEVEL, steps=last, period=0.75, seed=2)
     # late-ish publication times: each event's end is the next step's actual time
     times = [0.0] + [k * 0.75 + 0.01 * (k % 3) for k in range(1, last + 1)]
-    steps, events = _play(loop, actions[:last], times)
+    steps, events, screens = _play(loop, actions[:last], times)
     first = rewarded[0]
     assert events[0].step == first
     assert events[0].t == steps[first].game_t and events[0].end == steps[first + 1].game_t
-    assert events[0].reward == steps[first].reward and events[0].object == steps[first].object
+    assert events[0].object == steps[first].object is not None
+    # the rewards and the score are the participant's side, apart from the step
+    assert [s.step for s in screens] == [s.step for s in steps]
+    assert [k for k, s in enumerate(screens) if s.reward != 0] == [k for k in rewarded if k <= last]
+    assert screens[first] == Screen(first, steps[first].game_t, screens[first].reward,
+                                    sum(s.reward for s in screens[: first + 1]))  # fmt: skip
+    for msg in (steps[first], events[0]):
+        assert "reward" not in encode(msg).decode() and "earnings" not in encode(msg).decode()
     assert steps[-1].last and not any(s.last for s in steps[:-1])
     assert loop.done and sum(s.fallback for s in steps) == 0
     with pytest.raises(RuntimeError):
         loop.advance(99.0)
     # the final step's event ends one period after it, then End
     event, end = loop.finish(times[-1] + 0.75 + 0.002)
-    assert event == Event(step=last, t=times[-1], end=times[-1] + 0.75,
-                          object=steps[-1].object, reward=steps[-1].reward)  # fmt: skip
+    assert event == Event(step=last, t=times[-1], end=times[-1] + 0.75, object=steps[-1].object)
     assert end == End(steps=last, game_t=times[-1] + 0.752, reason="done")
     assert loop.offer(_action(last + 1, 0), arrived=99.0) == OTHER_STEP  # answering the end
 
@@ -202,7 +209,8 @@ def test_no_event_for_a_final_step_without_reward_and_stop_ends_early():
     loop = GameLoop(LEVEL, steps=3, period=0.75, seed=5)
     loop.start()
     last = [loop.advance(k * 0.75).step for k in range(1, 4)][-1]
-    assert last.reward == 0  # keeping direction from the start takes nothing in 3 steps
+    # keeping direction from the start takes nothing in 3 steps
+    assert last.object is None and loop.screen().reward == 0
     event, end = loop.finish(3.0)
     assert event is None and end == End(steps=3, game_t=3.0, reason="done")
     early = GameLoop(LEVEL, steps=10, period=0.75, seed=5)
@@ -313,11 +321,15 @@ class EchoAgent:
     """A tiny agent on its own zenoh session: answers each Step(k) with Action(k + 1)
     (turning by k mod 3) and records everything the game publishes."""
 
-    def __init__(self, node: Node, answer: bool = True, garbage_until: int = -1) -> None:
+    def __init__(
+        self, node: Node, answer: bool = True, garbage_until: int = -1, delay: float = 0.0
+    ) -> None:
         self.keys, self.answer, self.garbage_until = node.keys, answer, garbage_until
+        self.delay = delay  # real seconds before each answer
         self.session = open_session(BusConfig(connect=(f"tcp/127.0.0.1:{node.port}",)))
         self.decoder = Decoder()
         self.steps: list[Step] = []
+        self.screens: list[Screen] = []
         self.events: list[Event] = []
         self.ends: list[End] = []
         self.sent: dict[int, int] = {}
@@ -329,6 +341,7 @@ class EchoAgent:
         self.pub = self.session.declare_publisher(self.keys.action)
         self._subs = [
             self.session.declare_subscriber(self.keys.step, self._on_step),
+            self.session.declare_subscriber(self.keys.screen, self._on("screen", self.screens)),
             self.session.declare_subscriber(self.keys.event, self._on("event", self.events)),
             self.session.declare_subscriber(self.keys.end, self._on("end", self.ends)),
         ]
@@ -353,6 +366,8 @@ class EchoAgent:
             self.got_step.set()
             if msg is None or msg.last:
                 return
+            if self.delay:
+                time.sleep(self.delay)
             if self.answer:
                 a = (msg.step + 1) % 3
                 self.sent[msg.step + 1] = a
@@ -379,11 +394,11 @@ class EchoAgent:
 
 def garbage(k: int) -> list[bytes]:
     """Payloads that are not valid actions: random bytes, another version, NaN, wrong types."""
-    good = {"v": 1, "kind": "action", "step": k + 1, "action": 1, "ranking": 0,
+    good = {"v": 2, "kind": "action", "step": k + 1, "action": 1, "ranking": 0,
             "decided_wall": 0.0}  # fmt: skip
     return [
         np.random.default_rng(k).bytes(37),
-        json.dumps({**good, "v": 2}).encode(),
+        json.dumps({**good, "v": 1}).encode(),
         json.dumps({**good, "decided_wall": float("nan")}).encode(),  # Python writes NaN
         json.dumps({**good, "action": 7}).encode(),
         b"",
@@ -437,7 +452,12 @@ def test_episode_completes_with_an_agent_and_the_clock_answers(node_factory, age
     assert steps[-1].last and agent.ends == [End(30, agent.ends[0].game_t, "done")]
     assert agent.ends[0].game_t >= 31 * 0.75
     by_step = {s.step: s for s in steps}
-    rewarded = [s.step for s in steps if s.reward != 0]
+    # what the participant sees of each step comes apart from it, for every step
+    assert sorted(s.step for s in agent.screens) == list(range(31))
+    agent.screens.sort(key=lambda s: s.step)
+    rewarded = [s.step for s in agent.screens if s.reward != 0]
+    assert rewarded == [s.step for s in steps if s.object is not None]
+    assert agent.screens[-1].earnings == sum(s.reward for s in agent.screens)
     assert [e.step for e in agent.events] == rewarded
     for e in agent.events:
         nxt = by_step.get(e.step + 1)
@@ -452,6 +472,50 @@ def test_episode_completes_with_an_agent_and_the_clock_answers(node_factory, age
         assert (mine.car, mine.heading, mine.objects) == (s.car, s.heading, s.objects)
     assert "game: 30 steps (done)" in out and "0 fallbacks" in out and "0 late actions" in out
     assert "game: dropped payloads none" in err
+
+
+def test_lockstep_waits_for_a_slow_agent_and_keeps_game_time(node_factory, agent_factory):
+    # 0.75 s steps at --time-scale 50 last 15 ms; the agent answers after 60 ms. In real
+    # time most steps would fall back; in lockstep each waits, with the game clock held.
+    node = node_factory("--headless", "--time-scale", "50", "--steps", "12", "--lockstep",
+                        "--seed", "3")  # fmt: skip
+    agent = agent_factory(node, delay=0.06)
+    agent.alive()
+    assert agent.ended.wait(60)
+    rc, out, err = node.wait()
+    assert rc == 0, err
+    steps = agent.steps
+    assert [s.step for s in steps] == list(range(13)) and all(s.lockstep for s in steps)
+    assert sum(s.fallback for s in steps) == 0
+    assert all(s.action == agent.sent[s.step] for s in steps[1:])
+    assert [s.game_t for s in steps] == [k * 0.75 for k in range(13)]  # due times, exactly
+    assert agent.ends[0].game_t == 13 * 0.75
+    assert "0 fallbacks" in out and "lockstep: held 12 steps" in out, out
+
+
+def test_a_lockstep_step_falls_back_after_its_timeout(node_factory, agent_factory):
+    node = node_factory("--headless", "--time-scale", "50", "--steps", "3", "--lockstep",
+                        "--lockstep-timeout", "0.2", "--wait-for", "none")  # fmt: skip
+    rc, out, err = node.wait()
+    assert rc == 0, err
+    assert "3 fallbacks" in out and "this session is not reproducible" in out
+
+
+def test_pickup_steps_stay_on_screen_longer():
+    loop = GameLoop(LEVEL, steps=40, period=0.79, seed=2, pickup_period=1.17)
+    actions, rewarded = _planned_actions(seed=2, steps=40)
+    loop.start()
+    times = [0.0]
+    for k, a in enumerate(actions, start=1):
+        assert loop.deadline(k) == loop.due(k)  # deadline fraction 1: by the due time
+        loop.offer(_action(k, a), arrived=times[-1])
+        times.append(loop.next_due)
+        loop.advance(loop.next_due)
+    gaps = np.diff(times)
+    after_pickup = np.array([k in rewarded for k in range(0, 40)])
+    assert np.allclose(gaps[after_pickup], 1.17) and np.allclose(gaps[~after_pickup], 0.79)
+    with pytest.raises(ValueError, match="not taken yet"):
+        loop.due(loop.k + 2)
 
 
 def test_with_no_agent_every_step_is_a_fallback(node_factory):
@@ -471,7 +535,7 @@ def test_garbage_on_the_action_key_is_counted_and_never_crashes(node_factory, ag
     assert not agent.errors
     assert agent.garbage_sent == 25 * 6
     assert f"{agent.garbage_sent} dropped payloads" in out
-    assert "game: dropped payloads" in err and "version 2" in err
+    assert "game: dropped payloads" in err and "version 1" in err
     assert len(agent.steps) == 31 and agent.ends[0].reason == "done"
 
 

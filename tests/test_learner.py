@@ -11,7 +11,8 @@ import pytest
 from app.evaluation import event_predictions, inference_threads
 from app.live.game_loop import GameLoop
 from app.live.learner import NO_OFFSET, OnlineLearner
-from app.live.protocol import Event, Offset
+from app.live.protocol import End, Offset, Step
+from app.study.replay import timeline_messages
 from belief import HYPOTHESES, SECOND_BEST, Belief, hypothesis_index, prior_probs
 from reaction.dataset import Dataset
 from reaction.events import EventScorer
@@ -37,11 +38,29 @@ def episode(tiny_dataset):
     return ref.frames(), ref.timeline()
 
 
-def event_messages(timeline) -> list[Event]:
-    return [
-        Event(step=e.step + 1, t=e.t, end=e.end, object=e.object, reward=e.reward)
-        for e in timeline.events()
-    ]
+def step_messages(timeline) -> list[Step]:
+    """The game's step messages for a timeline (what the agent reads: times and objects)."""
+    return timeline_messages(timeline)[0]
+
+
+def end_message(timeline) -> End:
+    return timeline_messages(timeline)[1]
+
+
+def event_steps(timeline) -> list[int]:
+    """The step numbers of the timeline's reward events (what predictions are keyed by)."""
+    return [e.step + 1 for e in timeline.events()]
+
+
+def announce(learner, timeline, upto: int | None = None) -> list:
+    """Every step (and the end) of a timeline at once, or the steps up to ``upto``."""
+    steps = step_messages(timeline)
+    preds = []
+    for s in steps if upto is None else steps[: upto + 1]:
+        preds += learner.on_step(s)
+    if upto is None:
+        preds += learner.on_end(end_message(timeline))
+    return preds
 
 
 def offline(model, frames, timeline, anchors="step"):
@@ -49,23 +68,30 @@ def offline(model, frames, timeline, anchors="step"):
     return event_predictions(model, data, anchors)
 
 
-def feed(learner, frames, events, offset, seed=0, max_chunk=1024, offset_at=0):
-    """Frames in random-sized chunks (1..max_chunk, a message's limit); each event when a
-    live game would publish it (once its step has ended), some of them late; the offset
-    after ``offset_at`` frames. Returns every prediction, then the close()'s."""
+def feed(learner, timeline, frames, offset, seed=0, max_chunk=1024, offset_at=0):
+    """Frames in random-sized chunks (1..max_chunk, a message's limit); each step when a live
+    game would publish it, some of them late (and the ones after it with it: steps come in
+    order), then the end; the offset after ``offset_at`` frames. Returns every prediction,
+    then the close()'s."""
     rng = np.random.default_rng(seed)
     fl = list(frames.frames()) if isinstance(frames, FrameStream) else list(frames)
-    queue = list(events)
+    queue = [*step_messages(timeline), end_message(timeline)]
     preds, i = [], 0
     if offset_at == 0 and offset is not None:
         preds += learner.on_offset(offset)
+    shift = timeline.clock_offset
+
+    def publish(msg) -> list:
+        return learner.on_end(msg) if isinstance(msg, End) else learner.on_step(msg)
+
+    before = -np.inf  # the previous chunk's start
     while i < len(fl):
         now = fl[i].timestamp
-        due = [e for e in queue if e.end + (offset.offset if offset else 0) <= now]
-        for e in due:
-            if rng.random() < 0.8:  # the rest arrive a chunk or more later
-                queue.remove(e)
-                preds += learner.on_event(e)
+        # now and then the steps that came due during the last chunk come a chunk later
+        upto = before if rng.random() < 0.2 else now
+        while queue and queue[0].game_t + shift <= upto:
+            preds += publish(queue.pop(0))
+        before = now
         n = int(rng.integers(1, max_chunk + 1))
         if offset is not None and i < offset_at <= i + n:
             preds += learner.on_frames(fl[i:offset_at])
@@ -74,8 +100,8 @@ def feed(learner, frames, events, offset, seed=0, max_chunk=1024, offset_at=0):
         else:
             preds += learner.on_frames(fl[i : i + n])
         i += n
-    for e in queue:
-        preds += learner.on_event(e)
+    for msg in queue:
+        preds += publish(msg)
     return preds + learner.close()
 
 
@@ -89,13 +115,13 @@ def by_step(preds):
 def test_live_chunks_give_the_offline_probabilities_and_belief(model, episode, seed, max_chunk):
     frames, timeline = episode
     batch = offline(model, frames, timeline)
-    events = event_messages(timeline)
+    events = event_steps(timeline)
     learner = OnlineLearner(model, LEVEL, None, seed=0)
     # the offset arrives a while after the frames started: nothing may be lost meanwhile
-    preds = by_step(feed(learner, frames, events, Offset(timeline.clock_offset, 0.001, 0.5),
+    preds = by_step(feed(learner, timeline, frames, Offset(timeline.clock_offset, 0.001, 0.5),
                          seed=seed, max_chunk=max_chunk, offset_at=400))  # fmt: skip
-    assert sorted(preds) == [e.step for e in events] and learner.pending == 0
-    usable = [preds[e.step] for e in events if preds[e.step].probs is not None]
+    assert sorted(preds) == events and learner.pending == 0
+    usable = [preds[k] for k in events if preds[k].probs is not None]
     assert len(usable) == len(batch.objects) > 20
     assert len(events) - len(usable) == batch.skipped
     np.testing.assert_allclose([p.probs for p in usable], batch.probs, rtol=0, atol=1e-12)
@@ -110,7 +136,9 @@ def test_live_chunks_give_the_offline_probabilities_and_belief(model, episode, s
     snap = learner.snapshot(200)
     assert snap.events == len(usable) and snap.map in snap.tied
     np.testing.assert_allclose(snap.probs, expected.probs, atol=1e-12)
-    assert all(p.latency_ms >= 0 for p in preds.values())
+    assert all(p.wall_latency_ms >= 0 for p in preds.values())
+    # no decision was taken here: nothing can have been late for one
+    assert all(p.late_steps == 0 and p.late_s == 0 for p in preds.values())
 
 
 def test_onset_anchors_match_offline_too(model, episode):
@@ -118,7 +146,7 @@ def test_onset_anchors_match_offline_too(model, episode):
     batch = offline(model, frames, timeline, anchors="onset")
     learner = OnlineLearner(model, LEVEL, None, anchors="onset")
     offset = Offset(timeline.clock_offset, 0.0, 0.0)
-    preds = by_step(feed(learner, frames, event_messages(timeline), offset, seed=5, max_chunk=50))
+    preds = by_step(feed(learner, timeline, frames, offset, seed=5, max_chunk=50))
     usable = [p for _, p in sorted(preds.items()) if p.probs is not None]
     np.testing.assert_allclose([p.probs for p in usable], batch.probs, rtol=0, atol=1e-12)
     assert all(p.windows == 1 for p in usable)
@@ -129,25 +157,24 @@ def test_a_gap_in_the_frames_blocks_no_later_event(model, episode):
     unchanged), every later one is scored as offline scoring of the same frames scores it."""
     frames, timeline = episode
     offset = timeline.clock_offset
-    events = event_messages(timeline)
+    events = timeline.events()
     ts = frames.timestamp
     lo = int(np.searchsorted(ts, events[5].t + offset - 1.0))
     hi = int(np.searchsorted(ts, events[9].end + offset + 1.0))
     gapped = FrameStream.concatenate([frames.slice(0, lo), frames.slice(hi, len(frames))])
     batch = offline(model, gapped, timeline)
     learner = OnlineLearner(model, LEVEL, None)
-    preds = by_step(feed(learner, gapped, events, Offset(offset, 0.0, 0.0), seed=4, max_chunk=90))
-    gap = [preds[e.step] for e in events[6:9]]
+    preds = by_step(feed(learner, timeline, gapped, Offset(offset, 0.0, 0.0), seed=4, max_chunk=90))
+    gap = [preds[e.step + 1] for e in events[6:9]]
     assert all(p.probs is None and p.windows == 0 for p in gap)
     assert all(p.dropped.get("no_frames") or p.dropped.get("not_covered") for p in gap)
-    usable = [preds[e.step] for e in events if preds[e.step].probs is not None]
+    usable = [preds[e.step + 1] for e in events if preds[e.step + 1].probs is not None]
     np.testing.assert_allclose([p.probs for p in usable], batch.probs, rtol=0, atol=1e-12)
     # scored as the stream went, not all at the end: the gap's events resolved with the frames
     # after it (the close() at the end scores none of them)
     learner2 = OnlineLearner(model, LEVEL, None)
     learner2.on_offset(Offset(offset, 0.0, 0.0))
-    for e in events[:12]:
-        learner2.on_event(e)
+    announce(learner2, timeline, upto=events[11].step + 2)
     learner2.on_frames(list(gapped.slice(0, lo + 400).frames()))
     assert learner2.pending == 0
 
@@ -165,7 +192,7 @@ def test_a_restarted_frame_source_with_a_new_clock(model, episode):
     it; the new offset may come before or after the new frames."""
     frames, timeline = episode
     offset = timeline.clock_offset
-    events = event_messages(timeline)
+    events = timeline.events()
     ts = frames.timestamp
     cut = int(np.searchsorted(ts, events[5].t + offset))
     back = int(np.searchsorted(ts, events[9].t + offset))
@@ -178,9 +205,7 @@ def test_a_restarted_frame_source_with_a_new_clock(model, episode):
     for new_offset_first in (True, False):
         learner = OnlineLearner(model, LEVEL, None)
         learner.on_offset(Offset(offset, 0.001, float(ts[50])))
-        preds = []
-        for e in events:
-            preds += learner.on_event(e)
+        preds = announce(learner, timeline)
         preds += learner.on_frames(list(first.frames()))
         if new_offset_first:  # measured before its first frame
             preds += learner.on_offset(Offset(new_offset, 0.001, 0.1))
@@ -193,32 +218,32 @@ def test_a_restarted_frame_source_with_a_new_clock(model, episode):
         assert learner.counts["clock restarts"] == 1 and len(preds) == len(events)
         for e in events:
             expected = old if e.t + offset <= first.timestamp[-1] else new
-            got = preds[e.step].probs
-            if expected[e.step] is None:
+            got = preds[e.step + 1].probs
+            if expected[e.step + 1] is None:
                 assert got is None, e.step
             else:
-                np.testing.assert_allclose(got, expected[e.step], rtol=0, atol=1e-12)
-        assert all(preds[e.step].probs is None for e in events[5:9])  # the gap
-        assert sum(preds[e.step].probs is not None for e in events[:5]) >= 2
-        assert sum(preds[e.step].probs is not None for e in events[9:]) > 20
+                np.testing.assert_allclose(got, expected[e.step + 1], rtol=0, atol=1e-12)
+        assert all(preds[e.step + 1].probs is None for e in events[5:9])  # the gap
+        assert sum(preds[e.step + 1].probs is not None for e in events[:5]) >= 2
+        assert sum(preds[e.step + 1].probs is not None for e in events[9:]) > 20
 
 
 def test_events_without_an_offset_wait_and_are_unusable_at_the_end(model, episode):
     frames, timeline = episode
     learner = OnlineLearner(model, LEVEL, None)
-    events = event_messages(timeline)[:5]
-    preds = []
-    for e in events:
-        preds += learner.on_event(e)
+    events = event_steps(timeline)[:5]
+    steps = step_messages(timeline)
+    preds = announce(learner, timeline, upto=events[-1] + 1)
     preds += learner.on_frames(list(frames.slice(0, 2000).frames()))
     assert preds == [] and learner.pending == 5
     preds = learner.close()
-    assert [p.step for p in preds] == [e.step for e in events]
+    assert [p.step for p in preds] == events
     assert all(p.probs is None and p.dropped == {NO_OFFSET: 1} for p in preds)
     np.testing.assert_array_equal(learner.belief.probs, Belief.uniform().probs)
-    # an event after the end is scored at once
-    late = learner.on_event(dataclasses.replace(events[0], step=999))
-    assert len(late) == 1 and late[0].probs is None
+    # an event after the end is scored at once (when the step after it comes)
+    learner.on_step(dataclasses.replace(steps[events[0]], step=998))
+    late = learner.on_step(dataclasses.replace(steps[0], step=999, game_t=9999.0))
+    assert len(late) == 1 and late[0].step == 998 and late[0].probs is None
 
 
 def test_an_event_whose_frames_were_evicted_is_scored_at_once(model, episode):
@@ -226,10 +251,12 @@ def test_an_event_whose_frames_were_evicted_is_scored_at_once(model, episode):
     learner = OnlineLearner(model, LEVEL, None, keep_frames=300)
     learner.on_offset(Offset(timeline.clock_offset, 0.0, 0.0))
     learner.on_frames(list(frames.slice(0, 3000).frames()))
-    first = event_messages(timeline)[0]
-    (p,) = learner.on_event(first)
-    assert p.probs is None and p.dropped == {"evicted": 1}
-    assert learner.on_event(first) == [] and learner.counts["duplicate events"] == 1
+    first = event_steps(timeline)[0]
+    steps = step_messages(timeline)
+    assert learner.on_step(steps[first]) == []  # its event ends with the next step
+    (p,) = learner.on_step(steps[first + 1])
+    assert p.step == first and p.probs is None and p.dropped == {"evicted": 1}
+    assert learner.on_step(steps[first + 1]) == [] and learner.counts["steps again"] == 1
 
 
 # --- acting --------------------------------------------------------------------------------
@@ -327,3 +354,37 @@ def test_bad_arguments_and_a_step_off_the_level(model):
     with pytest.raises(ValueError, match="step 0"):
         learner.decide(dataclasses.replace(step, car=(0, 0)))  # a wall
     assert learner.ranking is None and learner.counts["decisions"] == 0
+
+
+def test_updates_that_miss_a_decision_are_counted_late(model, episode):
+    """In real time a decision never waits: an update whose windows had closed before a step
+    was decided, but whose frames came after, is late by the decisions it missed. A source
+    that declares its lag is not late by design."""
+    frames, timeline = episode
+    offset = timeline.clock_offset
+    fl = list(frames.frames())
+
+    def session(delay: float, declared: float) -> list:
+        learner = OnlineLearner(model, LEVEL, None, seed=0)
+        learner.on_offset(Offset(offset, 0.0, 0.0, lag=declared))
+        preds, i = [], 0
+        for s in step_messages(timeline):
+            j = i
+            while j < len(fl) and fl[j].timestamp <= s.game_t + offset - delay:
+                j += 1
+            preds += learner.on_frames(fl[i:j]) + learner.on_step(s)
+            i = j
+            learner.decide(s)
+        preds += learner.on_frames(fl[i:]) + learner.on_end(end_message(timeline))
+        return [p for p in preds + learner.close() if p.probs is not None]
+
+    prompt = session(0.0, 0.0)
+    assert len(prompt) > 20 and all(p.late_steps == 0 and p.late_s == 0 for p in prompt)
+    slow = session(3.0, 0.0)  # frames 3 s behind, undeclared: 2-5 steps of 0.79-1.17 s
+    assert [p.probs for p in slow] == [p.probs for p in prompt]  # late, not lost
+    # (the final step's event closes after the last decision: it cannot be late)
+    before_end = [p for p in slow if p.step < len(timeline.steps)]
+    late = [p.late_steps for p in before_end]
+    assert min(late) >= 2 and max(late) <= 5 and all(0 < p.late_s <= 3.0 for p in before_end)
+    declared = session(3.0, 3.0)  # the same frames from a source that says it lags 3 s
+    assert sum(p.late_steps for p in declared) == 0

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.live.protocol import BeliefState, Step
+from app.live.protocol import BeliefState, Screen, Step
 from app.live.recorder import STEPS_COLUMNS, StepTable, true_hypothesis
 from app.live.supervisor import NodeFailed, NodeSpec, Supervisor, pid_alive
 from belief import HYPOTHESES, TRUE_HYPOTHESIS
@@ -200,21 +200,15 @@ def test_a_child_goes_when_its_supervisor_is_killed_with_sigkill(tmp_path):
 # --- the per-step table (pure) -------------------------------------------------------------
 
 
-def _step(k: int, earnings: float = 0.0) -> Step:
+def _step(k: int) -> Step:
     return Step(
-        step=k,
-        game_t=0.75 * k,
-        wall=1000.0 + k,
-        action=0,
-        reward=0.0,
-        object=None,
-        fallback=False,
-        car=(1, 1),
-        heading=0,
-        objects=(),
-        earnings=earnings,
-        last=False,
-    )
+        step=k, game_t=0.75 * k, wall=1000.0 + k, action=0, object=None, fallback=False,
+        car=(1, 1), heading=0, objects=(), last=False,
+    )  # fmt: skip
+
+
+def _screen(k: int, earnings: float = 0.0, reward: float = 0.0) -> Screen:
+    return Screen(step=k, game_t=0.75 * k, reward=reward, earnings=earnings)
 
 
 def _belief(k: int, events: int, best: int) -> BeliefState:
@@ -227,6 +221,8 @@ def _belief(k: int, events: int, best: int) -> BeliefState:
 
 def test_step_rows_use_the_last_belief_of_their_step_and_carry_one_forward():
     table = StepTable(TRUE_HYPOTHESIS)
+    for k in range(4):
+        assert table.add_screen(_screen(k, earnings=-1.0 * k, reward=-1.0 * (k > 0))) == []
     assert table.add_step(_step(0)) == []
     assert table.add_belief(_belief(0, 0, 3)) == []  # a later belief for step 0 may come
     assert table.add_belief(_belief(0, 1, 0)) == []
@@ -241,6 +237,18 @@ def test_step_rows_use_the_last_belief_of_their_step_and_carry_one_forward():
     table.add_step(_step(3))
     rows = table.close()
     assert [(r["step"], r["map"], r["tau"]) for r in rows] == [(3, 5, -1.0)]
+    assert (rows[0]["reward"], rows[0]["earnings"]) == (-1.0, -3.0)  # the screen's
+
+
+def test_a_step_row_waits_for_what_the_participant_saw_of_it():
+    table = StepTable(TRUE_HYPOTHESIS)
+    table.add_step(_step(0))
+    table.add_step(_step(1))
+    assert table.add_belief(_belief(1, 0, 0)) == []  # step 0's screen has not come
+    rows = table.add_screen(_screen(0))
+    assert [(r["step"], r["reward"], r["earnings"]) for r in rows] == [(0, 0.0, 0.0)]
+    rows = table.close()  # at the end a row is written without it rather than lost
+    assert [(r["step"], r["reward"], r["earnings"]) for r in rows] == [(1, None, None)]
 
 
 def test_true_ranking_comes_from_the_level_rewards():
@@ -540,10 +548,12 @@ def test_the_recorder_writes_rows_as_they_come_and_counts_garbage(tmp_path):
     rec = SessionRecorder(tmp_path, "unit", level=load_level("8x8-blank"), viz=None)
     try:
         for k in range(3):
-            rec.on_sample(_Sample(keys.step, encode(_step(k, earnings=float(k)))))
+            rec.on_sample(_Sample(keys.screen, encode(_screen(k, earnings=float(k)))))
+            rec.on_sample(_Sample(keys.step, encode(_step(k))))
             rec.on_sample(_Sample(keys.belief, encode(_belief(k, k, k))))
         for key in (
             keys.step,
+            keys.screen,
             keys.event,
             keys.end,
             keys.action,
@@ -551,8 +561,9 @@ def test_the_recorder_writes_rows_as_they_come_and_counts_garbage(tmp_path):
             keys.belief,
             keys.frames,
             keys.offset,
+            keys.sync,
         ):
-            for junk in (b"", b"\xff\xfe", b'{"v": 1, "kind": "step", "step": NaN}', b"[]"):
+            for junk in (b"", b"\xff\xfe", b'{"v": 2, "kind": "step", "step": NaN}', b"[]"):
                 rec.on_sample(_Sample(key, junk))
         _wait(lambda: len(_rows(tmp_path / "steps.csv")) == 2, 10, "rows before the end")
     finally:
@@ -563,6 +574,6 @@ def test_the_recorder_writes_rows_as_they_come_and_counts_garbage(tmp_path):
         ("1", "1", "1.0"),
         ("2", "2", "2.0"),
     ]
-    assert rec.decoder.total_dropped() == 32
+    assert rec.decoder.total_dropped() == 40
     assert "drops (recorder):" in (tmp_path / "events.log").read_text()
     assert len(_rows(tmp_path / "belief.csv")) == 3

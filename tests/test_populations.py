@@ -125,7 +125,7 @@ def _reaction_stats(model: ReactionModel, people: int = 60) -> dict[str, float]:
         person = SimulatedParticipant(model, seed=500 + k)
         tl = tls[k % len(tls)]
         labels = [e.label for e in tl.events()]
-        drawn = person.reactions(tl, np.random.default_rng(k))
+        drawn = person.reactions(tl, seed=k)
         by_event = {r.event: r for r in drawn if r.cause == "event"}
         events += len(labels)
         reacted += len(by_event)

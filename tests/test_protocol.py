@@ -25,19 +25,21 @@ DOC = Path(__file__).resolve().parents[1] / "docs" / "protocol.md"
 # breaks them one field at a time.
 EXAMPLES: dict[str, P.Message] = {
     "step": P.Step(
-        step=12, game_t=9.0, wall=1735689609.25, action=1, reward=6.0, object="passenger",
+        step=12, game_t=9.0, wall=1735689609.25, action=1, object="passenger",
         fallback=False, car=(3, 4), heading=1,
         objects=((1, 2, "passenger"), (5, 5, "road_block"), (2, 6, "parked_car")),
-        earnings=11.0, last=False,
+        last=False, lockstep=True,
     ),
-    "event": P.Event(step=12, t=9.0, end=9.75, object="passenger", reward=6.0),
+    "screen": P.Screen(step=12, game_t=9.0, reward=6.0, earnings=11.0),
+    "event": P.Event(step=12, t=9.0, end=9.75, object="passenger"),
     "end": P.End(steps=200, game_t=150.0, reason="done"),
     "clock": P.Clock(game_t=42.137),
     "action": P.Action(step=13, action=2, ranking=0, decided_wall=1735689609.262),
-    "offset": P.Offset(offset=-3.2104, rtt=0.0006, camera_t=38.93),
+    "offset": P.Offset(offset=-3.2104, rtt=0.0006, camera_t=38.93, lag=0.0),
+    "sync": P.Sync(step=12, camera_t=6.809, frames=204, final=False),
     "prediction": P.Prediction(
         step=12, object="passenger", probs=(0.08, 0.17, 0.75), windows=23,
-        dropped={"face_lost": 2}, latency_ms=3.4,
+        dropped={"face_lost": 2}, late_steps=0, late_s=0.0, wall_latency_ms=3.4,
     ),
     "belief": P.BeliefState(
         step=12, events=3, probs=(0.52, 0.2, 0.1, 0.08, 0.06, 0.04), entropy=1.3918, map=0,
@@ -65,7 +67,7 @@ def make_frames(n: int = 5, t0: float = 10.0, lost: tuple[int, ...] = (2,)) -> l
     return out
 
 
-def raw_frames(rows: list[tuple], magic=b"EMPF", version=1, count=None) -> bytes:
+def raw_frames(rows: list[tuple], magic=b"EMPF", version=2, count=None) -> bytes:
     """Frames packed by hand from the documented layout (not by the module's encoder)."""
     head = struct.pack("<4sHH", magic, version, len(rows) if count is None else count)
     return head + b"".join(struct.pack("<d43f", *r) for r in rows)
@@ -83,7 +85,7 @@ def test_every_message_round_trips(kind):
     msg = EXAMPLES[kind]
     payload = P.encode(msg)
     d = json.loads(payload)
-    assert d["v"] == P.VERSION == 1 and d["kind"] == kind
+    assert d["v"] == P.VERSION == 2 and d["kind"] == kind
     dec = P.Decoder()
     assert dec.decode(kind, payload) == msg
     assert dec.received[kind] == 1 and dec.total_dropped() == 0
@@ -94,19 +96,28 @@ def test_optional_fields_and_null_probs_round_trip():
     for msg in (
         P.Prediction(step=3, object="road_block", probs=None, windows=0),
         P.Step(
-            step=0, game_t=0.0, wall=1.0, action=0, reward=0.0, object=None, fallback=False,
-            car=(4, 3), heading=0, objects=(), earnings=0.0, last=False,
+            step=0, game_t=0.0, wall=1.0, action=0, object=None, fallback=False,
+            car=(4, 3), heading=0, objects=(), last=False,
         ),
+        P.Offset(offset=1.0, rtt=0.0, camera_t=2.0),
+        P.Sync(step=3, camera_t=1.5, frames=0),
         P.BeliefState(
             step=0, events=0, probs=(1 / 6,) * 6, entropy=math.log(6), map=3, ranking=3,
             tied=(0, 1, 2, 3, 4, 5),
         ),
     ):  # fmt: skip
         assert dec.decode(msg.kind, P.encode(msg)) == msg
-    # the optional prediction fields may be left out altogether
-    bare = {"v": 1, "kind": "prediction", "step": 3, "object": "passenger", "probs": None}
+    # the optional fields may be left out altogether
+    bare = {"v": 2, "kind": "prediction", "step": 3, "object": "passenger", "probs": None}
     got = dec.decode("prediction", json.dumps({**bare, "windows": 0}).encode())
     assert got == P.Prediction(step=3, object="passenger", probs=None, windows=0)
+    step = json.loads(P.encode(EXAMPLES["step"]))
+    del step["lockstep"]
+    assert dec.decode("step", json.dumps(step).encode()).lockstep is False
+    for kind, name in (("offset", "lag"), ("sync", "final")):
+        d = json.loads(P.encode(EXAMPLES[kind]))
+        del d[name]
+        assert dec.decode(kind, json.dumps(d).encode()) == EXAMPLES[kind]
     # unknown fields are ignored (a compatible addition does not bump the version)
     extra = json.loads(P.encode(EXAMPLES["event"]))
     extra["comment"] = "added by a newer sender"
@@ -195,20 +206,27 @@ def _literal(kind: str, name: str, text: str) -> bytes:
 
 
 def _deep(n: int = 100_000) -> bytes:
-    return b'{"v":1,"kind":"x","a":' + b"[" * n + b"]" * n + b"}"
+    return b'{"v":2,"kind":"x","a":' + b"[" * n + b"]" * n + b"}"
 
 
 NUMBER_FIELDS = {
-    "step": ("game_t", "wall", "reward", "earnings"),
-    "event": ("t", "end", "reward"),
+    "step": ("game_t", "wall"),
+    "screen": ("game_t", "reward", "earnings"),
+    "event": ("t", "end"),
     "end": ("game_t",),
     "clock": ("game_t",),
     "action": ("decided_wall",),
-    "offset": ("offset", "rtt", "camera_t"),
-    "prediction": ("latency_ms",),
+    "offset": ("offset", "rtt", "camera_t", "lag"),
+    "sync": ("camera_t",),
+    "prediction": ("late_s", "wall_latency_ms"),
     "belief": ("entropy",),
 }
-OPTIONAL_FIELDS = {"prediction": ("dropped", "latency_ms")}
+OPTIONAL_FIELDS = {
+    "step": ("lockstep",),
+    "offset": ("lag",),
+    "sync": ("final",),
+    "prediction": ("dropped", "late_steps", "late_s", "wall_latency_ms"),
+}
 
 OUT_OF_RANGE: dict[str, list[dict]] = {
     "step": [
@@ -216,22 +234,24 @@ OUT_OF_RANGE: dict[str, list[dict]] = {
         {"object": "cat"}, {"car": [1]}, {"car": [1, 2, 3]}, {"car": [-1, 2]},
         {"objects": [[1, 2]]}, {"objects": [[1, 2, "cat"]]}, {"objects": [[1, 2, 3]] * 2},
         {"objects": [[1, 1, "passenger"]] * 1001}, {"fallback": 0}, {"last": "no"},
-        {"step": True}, {"objects": {"a": 1}},
+        {"step": True}, {"objects": {"a": 1}}, {"lockstep": 1},
     ],
+    "screen": [{"step": -1}, {"step": 2.0}, {"reward": "6"}, {"earnings": True}],
     "event": [
-        {"step": 0}, {"end": 9.0}, {"end": 8.0}, {"reward": 0}, {"object": None},
-        {"object": "cat"},
+        {"step": 0}, {"end": 9.0}, {"end": 8.0}, {"object": None}, {"object": "cat"},
     ],
     "end": [{"steps": -1}, {"reason": 3}, {"reason": "x" * 201}],
     "clock": [{"game_t": "now"}, {"game_t": True}],
     "action": [
         {"step": 0}, {"action": 3}, {"ranking": 6}, {"ranking": -1}, {"action": 1.0},
     ],
-    "offset": [{"rtt": -0.001}],
+    "offset": [{"rtt": -0.001}, {"lag": -0.5}],
+    "sync": [{"step": -1}, {"frames": -1}, {"frames": 2.5}, {"final": 0}],
     "prediction": [
         {"step": 0}, {"probs": [0.5, 0.5]}, {"probs": [0.5, 0.6, 0.1]},
         {"probs": [-0.1, 0.6, 0.5]}, {"windows": -1}, {"dropped": {"x": 1.5}},
-        {"dropped": [1]}, {"dropped": {"x": True}}, {"object": None},
+        {"dropped": [1]}, {"dropped": {"x": True}}, {"object": None}, {"late_steps": -1},
+        {"late_steps": 1.0}, {"late_s": -0.1},
     ],
     "belief": [
         {"probs": [0.5, 0.5]}, {"probs": [0.2] * 6}, {"map": 6}, {"ranking": 6},
@@ -245,15 +265,15 @@ def json_garbage(kind: str) -> list[tuple[str, bytes]]:
     cases = [
         ("random bytes", np.random.default_rng(0).bytes(200)),
         ("empty", b""),
-        ("not UTF-8", b'{"v":1,"kind":"' + kind.encode() + b'","x":"\xff\xfe"}'),
+        ("not UTF-8", b'{"v":2,"kind":"' + kind.encode() + b'","x":"\xff\xfe"}'),
         ("deep JSON", _deep()),
         ("JSON array", _json([_base(kind)])),
         ("JSON string", _json("hello")),
         ("JSON null", b"null"),
         ("too large", _with(kind, {"pad": "x" * (P.MAX_JSON_BYTES + 1)})),
-        ("version 2", _with(kind, {"v": 2})),
-        ("version 0", _with(kind, {"v": 0})),
-        ("version as a string", _with(kind, {"v": "1"})),
+        ("version 1", _with(kind, {"v": 1})),
+        ("version 3", _with(kind, {"v": 3})),
+        ("version as a string", _with(kind, {"v": "2"})),
         ("no version", _without(kind, "v")),
         ("wrong kind", _with(kind, {"kind": other})),
         ("no kind", _without(kind, "kind")),
@@ -291,14 +311,14 @@ def frame_garbage() -> list[tuple[str, bytes]]:
         ("random bytes", np.random.default_rng(1).bytes(8 + 180 * 3)),
         ("empty", b""),
         ("shorter than the header", good[:5]),
-        ("header only, count 0", struct.pack("<4sHH", b"EMPF", 1, 0)),
+        ("header only, count 0", struct.pack("<4sHH", b"EMPF", 2, 0)),
         ("count 0 with records", raw_frames(rows, count=0)),
         ("truncated record", good[:-1]),
         ("one byte too many", good + b"\0"),
         ("wrong magic", raw_frames(rows, magic=b"EMPX")),
         ("JSON instead of frames", P.encode(EXAMPLES["offset"])),
-        ("version 2", raw_frames(rows, version=2)),
-        ("version 0", raw_frames(rows, version=0)),
+        ("version 1", raw_frames(rows, version=1)),
+        ("version 3", raw_frames(rows, version=3)),
         ("count says more", raw_frames(rows, count=4)),
         ("count says fewer", raw_frames(rows, count=2)),
         ("count above 1024", raw_frames([good_row(i / 30) for i in range(1025)])),
@@ -426,8 +446,8 @@ def test_documented_keys_are_the_module_keys():
     keys = P.Keys("S")
     module = {
         getattr(keys, name).removeprefix("empathic/S/")
-        for name in ("step", "event", "end", "clock", "action", "prediction", "belief",
-                     "frames", "offset")
+        for name in ("step", "screen", "event", "end", "clock", "action", "prediction",
+                     "belief", "frames", "offset", "sync")
     } | {keys.alive("<node>").removeprefix("empathic/S/")}  # fmt: skip
     assert module <= set(rows), f"missing from the key table: {module - set(rows)}"
     assert "`empathic/<session>/`" in text and "`empathic/<session>/**`" in text

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import math
 import os
 import signal
 import subprocess
@@ -27,7 +26,7 @@ from app.cli import main as cli_main
 from app.cmd_online import node_parser
 from app.live import reaction_node
 from app.live.bus import BusConfig, free_loopback_port, open_session
-from app.live.protocol import Clock, Decoder, End, Keys, Step, encode
+from app.live.protocol import Clock, Decoder, End, Keys, Screen, Step, Sync, encode
 from reaction.schema import AU_R_COLUMNS
 from reaction.simulator import ReactionModel, draw_participant
 
@@ -41,8 +40,9 @@ GAME_ORIGIN = 1000.0  # the fake game's clock reads this at its start: the offse
 class FakeGame:
     """Serves ``game/clock`` and publishes steps; collects what the node publishes."""
 
-    def __init__(self, session_id: str, time_scale: float = SCALE) -> None:
+    def __init__(self, session_id: str, time_scale: float = SCALE, lockstep: bool = False) -> None:
         self.keys = Keys(session_id)
+        self.lockstep = lockstep
         self.port = free_loopback_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.scale = time_scale
@@ -52,16 +52,22 @@ class FakeGame:
         self.lock = threading.Lock()
         self.offsets: list[Any] = []
         self.frames: list[Any] = []
+        self.syncs: list[Sync] = []
         self.steps: list[Step] = []
+        self.rewards: dict[int, float] = {}  # what each step paid (the participant's side)
+        self.earnings = 0.0
+        self.synced = threading.Condition(self.lock)
         self.declared = [
             self.session.declare_queryable(self.keys.clock, self._on_query),
             self.session.declare_subscriber(self.keys.offset, self._collect("offset")),
             self.session.declare_subscriber(self.keys.frames, self._collect("frames")),
+            self.session.declare_subscriber(self.keys.sync, self._collect("sync")),
         ]
         # BLOCK, as the game's own publishers: zenoh's default (DROP) loses messages under a
         # flood, and the garbage test floods
         block = zenoh.CongestionControl.BLOCK
         self.step_pub = self.session.declare_publisher(self.keys.step, congestion_control=block)
+        self.screen_pub = self.session.declare_publisher(self.keys.screen, congestion_control=block)
         self.end_pub = self.session.declare_publisher(self.keys.end, congestion_control=block)
 
     def now(self) -> float:
@@ -78,6 +84,9 @@ class FakeGame:
                     self.offsets.append(msg)
                 elif kind == "frames" and msg is not None:
                     self.frames.extend(msg)
+                elif kind == "sync" and msg is not None:
+                    self.syncs.append(msg)
+                    self.synced.notify_all()
 
         return on
 
@@ -97,22 +106,43 @@ class FakeGame:
         while (left := (game_t - self.now()) / self.scale) > 0:
             time.sleep(min(left, 0.01))
 
-    def step(self, k: int, reward: float) -> Step:
-        obj = {6.0: "passenger", -1.0: "road_block", -5.0: "parked_car"}.get(reward)
+    def step(
+        self,
+        k: int,
+        reward: float,
+        *,
+        game_t: float | None = None,
+        obj: str | None = None,
+        car=(3, 3),
+        heading: int = 0,
+        objects=((1, 1, "passenger"),),
+    ) -> Step:
+        """Step ``k``: what the participant sees of it (its reward), then the step itself."""
+        if obj is None:
+            obj = {6.0: "passenger", -1.0: "road_block", -5.0: "parked_car"}.get(reward)
+        game_t = self.now() if game_t is None else game_t
+        self.earnings += reward
+        self.rewards[k] = reward
+        self.screen_pub.put(encode(Screen(k, game_t, reward, self.earnings)))
         s = Step(
-            step=k, game_t=self.now(), wall=time.time(), action=0, reward=reward, object=obj,
-            fallback=False, car=(3, 3), heading=0, objects=((1, 1, "passenger"),),
-            earnings=0.0, last=False,
+            step=k, game_t=game_t, wall=time.time(), action=0, object=obj, fallback=False,
+            car=car, heading=heading, objects=objects, last=False, lockstep=self.lockstep,
         )  # fmt: skip
         self.step_pub.put(encode(s))
         self.steps.append(s)
         return s
 
-    def end(self, steps: int) -> None:
-        self.end_pub.put(encode(End(steps=steps, game_t=self.now(), reason="done")))
+    def wait_sync(self, k: int, timeout: float = 30.0) -> Sync:
+        with self.synced:
+            assert self.synced.wait_for(lambda: any(x.step >= k for x in self.syncs), timeout)
+            return self.syncs[-1]
+
+    def end(self, steps: int, game_t: float | None = None) -> None:
+        game_t = self.now() if game_t is None else game_t
+        self.end_pub.put(encode(End(steps=steps, game_t=game_t, reason="done")))
 
     def close(self) -> None:
-        for d in (*self.declared, self.step_pub, self.end_pub):
+        for d in (*self.declared, self.step_pub, self.screen_pub, self.end_pub):
             with contextlib.suppress(Exception):
                 d.undeclare()
         self.session.close()
@@ -215,9 +245,12 @@ def test_node_measures_the_offset_and_its_frames_react_to_the_rewards(game, monk
     assert np.median(errors) < 0.005, errors
     assert all(e <= o.rtt / SCALE / 2 + 0.002 for e, o in zip(errors, game.offsets, strict=True))
 
-    # every reward step reached the source on the camera clock
-    reward_steps = [s for s in game.steps if s.reward != 0]
+    # every reward step reached the source on the camera clock, with the reward its screen
+    # showed (the steps themselves carry none); there is no near miss on this map
+    reward_steps = [s for s in game.steps if game.rewards[s.step] != 0]
     assert [s.game_t for s in node.stimuli] == [s.game_t for s in reward_steps]
+    assert [s.reward for s in node.stimuli] == [game.rewards[s.step] for s in reward_steps]
+    assert all(s.kind == "event" for s in node.stimuli)
     for stim in node.stimuli:
         assert abs(stim.camera_t - (stim.game_t + truth)) / SCALE < 0.01
 
@@ -235,7 +268,7 @@ def test_node_measures_the_offset_and_its_frames_react_to_the_rewards(game, monk
     def after(reward: float) -> np.ndarray:  # mean AU04 in the 2.5 s after each event
         vals = []
         for s in reward_steps:
-            if s.reward == reward:
+            if game.rewards[s.step] == reward:
                 t = s.game_t + truth
                 sel = (ts >= t) & (ts < t + 2.5) & ok
                 vals.append(au4[sel].mean())
@@ -251,8 +284,8 @@ def test_node_measures_the_offset_and_its_frames_react_to_the_rewards(game, monk
             continue
         stim = node.stimuli[r.event]
         assert -2.8 - 1e-9 <= r.onset - stim.camera_t <= 3.6 + 1e-9
-        if "eyebrow_frown" not in r.gestures or r.onset < stim.camera_t:
-            continue  # (an anticipated reaction may start before the node heard of it)
+        if "eyebrow_frown" not in r.gestures:
+            continue
         hold_end = r.onset + r.duration - max(0.3, 0.4 * r.duration)
         sel = (ts >= r.onset + 0.3) & (ts < hold_end) & ok
         if sel.sum() >= 3:
@@ -265,10 +298,10 @@ GARBAGE = [
     b"",
     b"\xff\xfe\x00garbage",
     b"[1, 2, 3]",
-    b'{"v": 2, "kind": "step"}',
-    b'{"v": 1, "kind": "end"}',
-    b'{"v": 1, "kind": "step", "step": 3, "game_t": NaN}',
-    json.dumps({"v": 1, "kind": "step", "step": "x"}).encode(),
+    b'{"v": 1, "kind": "step"}',
+    b'{"v": 2, "kind": "end"}',
+    b'{"v": 2, "kind": "step", "step": 3, "game_t": NaN}',
+    json.dumps({"v": 2, "kind": "step", "step": "x"}).encode(),
     b"{" * 5000,
     b"x" * 200_000,
     b"EMPF\x01\x00\x01\x00",
@@ -284,12 +317,10 @@ def test_garbage_on_the_step_and_end_keys_never_crashes_the_node(game, monkeypat
             game.sleep_until(GAME_ORIGIN + k * PERIOD)
             for junk in GARBAGE:
                 game.step_pub.put(junk)
+                game.screen_pub.put(junk)
                 game.end_pub.put(junk)
             if k == 10:  # well-formed, but not a reward the participant knows
-                bad = Step(step=10, game_t=game.now(), wall=0.0, action=0, reward=2.5,
-                           object="passenger", fallback=False, car=(0, 0), heading=0,
-                           objects=(), earnings=0.0, last=False)  # fmt: skip
-                game.step_pub.put(encode(bad))
+                game.step(10, 2.5, obj="passenger", car=(0, 0), objects=())
             else:
                 game.step(k, 6.0 if k % 4 == 0 else 0.0)
         with game.lock:
@@ -303,7 +334,7 @@ def test_garbage_on_the_step_and_end_keys_never_crashes_the_node(game, monkeypat
     assert len(game.frames) > during
     summary = [line for line in capfd.readouterr().err.splitlines() if "frames in" in line]
     assert len(summary) == 1
-    assert "step: " in summary[0] and "end: " in summary[0]
+    assert "step: " in summary[0] and "end: " in summary[0] and "screen: " in summary[0]
     assert "stimulus refused" in summary[0]
 
 
@@ -318,8 +349,10 @@ def test_sigterm_stops_the_node_process_cleanly(game, tmp_path):
         proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stderr=err, start_new_session=True)
     try:
         game.wait_for_node()
-        give_up = time.monotonic() + 30
+        give_up, k = time.monotonic() + 30, 0
         while time.monotonic() < give_up and not (game.offsets and game.frames):
+            game.step(k, 0.0)  # a real-time game: the first step starts the node's work
+            k += 1
             time.sleep(0.05)
         assert game.offsets and game.frames
         proc.send_signal(signal.SIGTERM)
@@ -360,7 +393,6 @@ def test_bad_options_are_usage_errors(capsys):
             code = e.code
         assert code == 2, bad
     assert "Traceback" not in capsys.readouterr().err
-    assert math.isfinite(reaction_node.DEFAULT_LAG)
 
 
 def test_node_with_openface_publishes_its_frames_and_stops_it(tmp_path, monkeypatch):
@@ -393,3 +425,98 @@ def test_node_with_openface_publishes_its_frames_and_stops_it(tmp_path, monkeypa
         assert _pid_gone(pid)  # and OpenFace with it
     finally:
         g.close()
+
+
+# --- lockstep: the live participant is the offline one -------------------------------------
+
+
+def _dataset_episode(root: Path, pid: str, name: str):
+    """A simulated dataset episode: its participant's seed, its index among theirs (the seed
+    ``watch`` was given), its timeline and frames, and the behaviour episode it shows
+    (re-rolled from the pool seed its timeline records), with the states the game had."""
+    from reaction.dataset import Dataset
+    from robotaxi.agents import MixedAgent
+    from robotaxi.env import RobotaxiEnv
+    from robotaxi.episode import rollout
+    from robotaxi.level import load_level
+
+    ds = Dataset.open(root)
+    ref = next(e for e in ds.episodes() if e.participant == pid and e.name == name)
+    person = json.loads((root / pid / "participant.json").read_text())
+    timeline = ref.timeline()
+    level = load_level(timeline.info["level"])
+    episode = rollout(RobotaxiEnv(level), MixedAgent(level), seed=timeline.info["pool_seed"])
+    assert [r.reward for r in episode.steps] == [s.reward for s in timeline.steps]
+    index = person["episodes"].index(name)
+    return person["reaction_params"]["seed"], index, timeline, ref.frames(), episode
+
+
+def _wire_step(state) -> dict:
+    """What a game's Step message says of a robotaxi state (as app.live.game_loop does)."""
+    from app.live.game_loop import HEADING_CODES, OBJECT_CODES
+
+    x, y = state.head
+    objects = tuple(sorted((cy, cx, OBJECT_CODES[t]) for (cx, cy), t in state.objects.items()))
+    return {"car": (y, x), "heading": HEADING_CODES[state.heading], "objects": objects}
+
+
+def test_in_lockstep_the_node_films_the_datasets_episode_frame_for_frame(tiny_dataset, monkeypatch):
+    """The reaction node, shown a stage-1 dataset episode step by step (its timing: 0.79 s,
+    1.17 s after a pickup, jittered; its near misses seen in the states), gives exactly the
+    frames the offline simulator wrote for that participant, episode and seed: the reactions
+    to events and near misses, those that start before their event, the idle expressions
+    and the noise - whatever the speed, since each step is answered before the next."""
+    pseed, index, timeline, recorded, episode = _dataset_episode(tiny_dataset, "P02", "episode_2")
+    game = FakeGame(f"test-{uuid.uuid4().hex[:8]}", time_scale=1000.0, lockstep=True)
+    try:
+        argv = [
+            "--session", game.keys.session, "--connect", game.endpoint, "--time-scale", "1000",
+            "--seed", str(index), "--participant-seed", str(pseed),
+            "--camera-offset", repr(timeline.clock_offset), "--end-tail", "4",
+        ]  # fmt: skip
+        with NodeThread(argv, monkeypatch) as node:
+            game.wait_for_node()
+            for k, state in enumerate(episode.states):
+                t = timeline.start if k == 0 else timeline.steps[k - 1].t
+                reward = 0.0 if k == 0 else timeline.steps[k - 1].reward
+                obj = None if k == 0 else timeline.steps[k - 1].object
+                game.step(k, reward, game_t=t, obj=obj, **_wire_step(state))
+                sync = game.wait_sync(k)  # the game waits for its answer: lockstep
+                assert sync.step == k
+            game.end(len(timeline.steps), game_t=timeline.end)
+            node.thread.join(timeout=60)
+            assert node.result == {"rc": 0}, node.result
+        source = node.sources[0]
+    finally:
+        game.close()
+    assert source.clipped == 0  # no reaction began before the frames already sent
+    kinds = [s.kind for s in node.stimuli]
+    assert kinds.count("event") == len(timeline.events()) and "near_miss" in kinds
+    assert kinds.count("near_miss") == len(timeline.near_misses)
+    with game.lock:
+        frames, syncs, offsets = list(game.frames), list(game.syncs), list(game.offsets)
+    assert syncs[-1].final and syncs[-1].frames == len(frames)
+    assert offsets[0].offset == timeline.clock_offset and offsets[0].rtt == 0.0
+    assert offsets[0].lag == 2.8  # a reaction may start this long before its event
+    # the same frames as the dataset's (as its CSV holds them: float32 on the wire)
+    n = len(recorded)
+    assert abs(len(frames) - n) <= 1
+    live = FrameStreamOf(frames[: min(n, len(frames))])
+    rec = recorded.slice(0, len(live.timestamp))
+    np.testing.assert_allclose(live.timestamp, rec.timestamp, rtol=0, atol=5e-7)
+    np.testing.assert_array_equal(live.success, rec.success)
+    ok = rec.success
+    for name in ("pose", "au_r", "au_c"):
+        got, want = getattr(live, name)[ok], getattr(rec, name)[ok]
+        np.testing.assert_allclose(got, want, rtol=2e-7, atol=1e-7, err_msg=name)
+    assert ok.mean() > 0.8 and (~ok).any()
+
+
+class FrameStreamOf:
+    """Arrays of decoded frames, as the dataset's FrameStream holds them."""
+
+    def __init__(self, frames: list) -> None:
+        self.timestamp = np.array([f.timestamp for f in frames])
+        self.success = np.array([f.success for f in frames])
+        for name in ("pose", "au_r", "au_c"):
+            setattr(self, name, np.array([getattr(f, name) for f in frames]))

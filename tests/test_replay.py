@@ -156,8 +156,11 @@ def test_the_input_log_keeps_what_was_written_and_drops_a_cut_record(tmp_path):
     ]
     path.write_bytes(path.read_bytes()[:-3])  # killed in the middle of the last write
     assert [t for t, _, _ in read_input_log(path)] == ["step"]
-    path.write_bytes(b"EMPI\x01\x00" + b"\xff" * 20)
+    path.write_bytes(b"EMPI\x02\x00" + b"\xff" * 20)
     with pytest.raises(ReplayError, match="corrupt"):
+        read_input_log(path)
+    path.write_bytes(b"EMPI\x01\x00")  # recorded before protocol version 2
+    with pytest.raises(ReplayError, match="version 1 .recorded before the live protocol's"):
         read_input_log(path)
 
 

@@ -4,6 +4,7 @@ face pipeline on a video file (camera:VIDEO)."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import re
@@ -30,7 +31,7 @@ from reaction.sources import (
     open_source,
     parse_source,
 )
-from reaction.timeline import REWARD_CLASSES, Step, Timeline
+from reaction.timeline import REWARD_CLASSES, NearMiss, Step, Timeline
 
 R = {name: i for i, name in enumerate(AU_R_COLUMNS)}
 
@@ -107,7 +108,7 @@ def test_external_and_openface_at_another_time_scale_are_refused(files):
         open_source(parse_source(f"openface:{exe}"), time_scale=20)
 
 
-# --- the live simulated participant against watch ------------------------------------------
+# --- the live simulated participant is watch ------------------------------------------------
 
 
 def _timeline(seed: int, steps: int = 160, period: float = 0.75) -> Timeline:
@@ -116,7 +117,8 @@ def _timeline(seed: int, steps: int = 160, period: float = 0.75) -> Timeline:
     for k in range(1, steps + 1):
         reward = float(rng.choice(REWARD_CLASSES)) if rng.random() < 0.3 else 0.0
         out.append(Step(period * k, reward, None if reward == 0 else "passenger"))
-    return Timeline(out, clock_offset=1.0)
+    misses = [NearMiss(period * k, "parked_car") for k in range(3, steps, 11)]
+    return Timeline(out, clock_offset=1.0, near_misses=misses)
 
 
 def _live_frames(
@@ -127,24 +129,129 @@ def _live_frames(
     chunk: float,
     lag: float,
     informative: bool = True,
+    rng: np.random.Generator | None = None,
 ):
     """Drive the live form as the node does: each event announced once the camera clock has
-    passed it, frames rendered up to ``lag`` behind the clock."""
+    passed it (a near miss one step later: only then is it known the taxi did not take the
+    object), frames rendered up to ``lag`` behind the clock in chunks of ``chunk`` seconds
+    (random sizes up to it with ``rng``)."""
     live = person.live(seed=seed, start=0.0, informative=informative)
-    events = [(e.t + tl.clock_offset, e.reward) for e in tl.events()]
-    end = tl.end + tl.clock_offset + 4.0
+    shift = tl.clock_offset
+    stimuli = sorted(
+        [(e.t + shift, 0, (e.t + shift, e.reward, e.step + 1)) for e in tl.events()]
+        + [(m.t + shift + 0.75, 1, (m.t + shift, step, j)) for step, j, m in _keys(tl)]
+    )
+    end = tl.end + shift + 4.0
     parts, i, t = [], 0, 0.0
     while live.horizon <= end:
-        t += chunk
-        while i < len(events) and events[i][0] <= t:
-            live.event(*events[i])
+        t += chunk if rng is None else float(rng.uniform(0.001, chunk))
+        while i < len(stimuli) and stimuli[i][0] <= t:
+            _, kind, args = stimuli[i]
+            (live.event if kind == 0 else live.near_miss)(*args)
             i += 1
         part = live.frames_until(min(t - lag, end))
         if part is not None:
             parts.append(part)
         if t - lag > end:
             break
-    return FrameStream.concatenate(parts), live.reactions
+    return FrameStream.concatenate(parts), live
+
+
+def _keys(tl: Timeline):
+    from reaction.simulator import _near_miss_keys
+
+    return _near_miss_keys(tl)
+
+
+def _same(a: FrameStream, b: FrameStream) -> bool:
+    return len(a) == len(b) and all(
+        np.array_equal(getattr(a, n), getattr(b, n), equal_nan=True)
+        for n in ("timestamp", "success", "pose", "au_r", "au_c", "frame", "confidence")
+    )
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_live_sim_renders_exactly_what_watch_renders(seed):
+    """Stimuli told as they happen, frames asked for in random chunks 2.8 s (the lead) behind
+    the newest: the frames are watch's to the last bit, so the live participant is the one a
+    stage-1 dataset was simulated with."""
+    tl = _timeline(seed)
+    model = ReactionModel(lost_frame_garbage=seed % 2 == 1)
+    person = SimulatedParticipant(model, seed=seed)
+    watched = person.watch(tl, seed=3)
+    rng = np.random.default_rng(seed)
+    live, participant = _live_frames(person, tl, 3, chunk=1.5, lag=person.lead, rng=rng)
+    n = len(watched.frames)
+    assert participant.clipped == 0 and len(live) in (n, n + 1)
+    assert _same(live.slice(0, n), watched.frames)
+    if not person.params.barely_reacts:
+        assert {"event", "near_miss"} <= {r.cause for r in participant.reactions}
+
+
+def test_with_too_short_a_lag_reactions_before_their_event_are_cut():
+    tl = _timeline(2)
+    person = SimulatedParticipant(ReactionModel(anticipation_prob=0.5), seed=2)
+    watched = person.watch(tl, seed=0).frames
+    live, participant = _live_frames(person, tl, 0, chunk=0.1, lag=0.3)
+    starts = [e.t + tl.clock_offset for e in tl.events()]
+    early = [r for r in participant.reactions if r.cause == "event"
+             and r.onset < starts[r.event] - 0.4]  # fmt: skip
+    assert len(early) > 5 and participant.clipped >= len(early)  # counted and reported
+    differ = ~np.isclose(live.slice(0, len(watched)).au_r, watched.au_r, equal_nan=True).all(1)
+    assert 0 < differ.mean() < 0.5
+
+
+def test_reactions_are_keyed_by_their_step_not_by_what_came_before():
+    """Leaving an event out changes no other reaction: each is drawn from its own stream."""
+    tl = _timeline(2)
+    person = SimulatedParticipant(seed=2)
+    a = person.live(seed=0)
+    b = person.live(seed=0)
+    events = tl.events()
+    ra = [a.event(e.t, e.reward, e.step + 1) for e in events]
+    rb = [b.event(e.t, e.reward, e.step + 1) for e in events[1:]]
+    strip = [dataclasses.replace(r, event=None) if r else None for r in ra[1:]]
+    assert strip == [dataclasses.replace(r, event=None) if r else None for r in rb]
+
+
+def test_live_frames_are_a_continuous_30_fps_openface_stream():
+    person = SimulatedParticipant(seed=3)
+    live = person.live(seed=1, start=123.4567)
+    parts = [live.frames_until(t) for t in np.arange(123.5, 140.0, 0.1)]
+    assert live.frames_until(139.0) is None  # nothing new before the horizon
+    f = FrameStream.concatenate([p for p in parts if p is not None])
+    assert f.timestamp[0] == pytest.approx(math.ceil(123.4567 * 30) / 30)
+    assert np.allclose(np.diff(f.timestamp), 1 / 30, atol=1e-6)
+    assert list(f.frame) == list(range(1, len(f) + 1))
+    ok = f.success
+    assert np.isnan(f.au_r[~ok]).all() and (f.au_r[ok] >= 0).all() and (f.au_r[ok] <= 5).all()
+    assert set(np.unique(f.au_c[ok])) <= {0.0, 1.0}
+
+
+def test_a_reaction_shows_after_its_event():
+    model = ReactionModel(
+        react_prob=(1.0, 1.0, 1.0), anticipation_prob=0.0, latency_log_sd=0.0,
+        barely_reacting_share=0.0, expressiveness_beta=(50.0, 1.0), idle_smile_per_min=0.0,
+        idle_brow_per_min=0.0,
+    )  # fmt: skip
+    person = SimulatedParticipant(model, seed=1)
+    live = person.live(seed=0, start=0.0)
+    frames, announced = [], False
+    for t in np.arange(0.1, 12.0, 0.1):  # 0.1 s ticks, frames the lead behind
+        if not announced and t >= 5.0:
+            r = live.event(5.0, -5.0, step=7)
+            announced = True
+        part = live.frames_until(t - person.lead)
+        if part is not None:
+            frames.append(part)
+    f = FrameStream.concatenate(frames)
+    assert r is not None and r.onset == pytest.approx(5.0 + person.params.latency_median)
+    ts, au4 = f.timestamp, f.au_r[:, R["AU04_r"]]
+    during = (ts >= r.onset + 0.3) & (ts < r.onset + r.duration - 0.5) & f.success
+    before = (ts < 4.5) & f.success
+    if "eyebrow_frown" in r.gestures:
+        assert np.nanmean(au4[during]) > np.nanmean(au4[before]) + 1.0
+    assert ts[0] == 0.0 and np.allclose(np.diff(ts), 1 / 30, atol=1e-6)
 
 
 def _per_event(frames: FrameStream, tl: Timeline, window=(0.0, 2.5)):
@@ -183,105 +290,6 @@ def _rates(reactions, tl: Timeline) -> np.ndarray:
     ])  # fmt: skip
 
 
-@pytest.fixture(scope="module")
-def sim_vs_watch():
-    """80 participants, each on its own 160-step timeline, watched both ways."""
-    watch_stats, live_stats = {c: [] for c in range(3)}, {c: [] for c in range(3)}
-    rates = np.zeros((2, 3, 2))
-    background = []  # per participant: (watch, live) of lost share, mean AU45, sd of yaw
-    for seed in range(80):
-        tl = _timeline(seed)
-        person = SimulatedParticipant(seed=seed)
-        watched = person.watch(tl, seed=seed)
-        # 1-s chunks announced up to 1 s late, rendered 1.2 s behind: every frame from an
-        # event on is rendered after the event is known, as with the node's 0.1 s and 0.3 s.
-        live, reactions = _live_frames(person, tl, seed, chunk=1.0, lag=1.2)
-        for stats, frames in ((watch_stats, watched.frames), (live_stats, live)):
-            for c, v in _per_event(frames, tl).items():
-                stats[c].append(v)
-        rates[0] += _rates(watched.reactions, tl)
-        rates[1] += _rates(reactions, tl)
-
-        def bg(f: FrameStream):
-            ok = f.success
-            return (1 - ok.mean(), f.au_r[ok, R["AU45_r"]].mean(), f.pose[ok, 4].std())
-
-        background.append((bg(watched.frames), bg(live)))
-    cat = lambda d: {c: np.concatenate([x for x in v if len(x)]) for c, v in d.items()}  # noqa: E731
-    return cat(watch_stats), cat(live_stats), rates, np.array(background)
-
-
-def test_live_sim_reacts_like_watch_per_event(sim_vs_watch):
-    watch, live, _, _ = sim_vs_watch
-    for c in (0, 2):  # -5 and +6
-        assert len(watch[c]) > 400 and len(live[c]) > 400
-        for j, name in enumerate(("AU12", "AU04", "pitch energy")):
-            ok, z = _within(watch[c][:, j], live[c][:, j])
-            assert ok, f"{name} after {REWARD_CLASSES[c]:+g}: watch and live differ ({z:.1f} SE)"
-    # the check has teeth: the same statistic tells -5 from +6 by far
-    _, z = _within(live[0][:, 1], live[2][:, 1])
-    assert z > 8 and live[0][:, 1].mean() > live[2][:, 1].mean()  # frowns after -5
-
-
-def test_live_sim_reacts_as_often_as_watch_per_class(sim_vs_watch):
-    _, _, rates, _ = sim_vs_watch
-    for c in range(3):
-        (k1, n1), (k2, n2) = rates[0, c], rates[1, c]
-        p = (k1 + k2) / (n1 + n2)
-        se = math.sqrt(p * (1 - p) * (1 / n1 + 1 / n2))
-        assert abs(k1 / n1 - k2 / n2) < 4 * se, (c, k1 / n1, k2 / n2)
-    assert rates[1, 0, 0] / rates[1, 0, 1] > rates[1, 1, 0] / rates[1, 1, 1]  # -5 > -1
-
-
-def test_live_sim_has_watchs_background_and_tracking_losses(sim_vs_watch):
-    *_, bg = sim_vs_watch
-    diff = bg[:, 1] - bg[:, 0]  # paired by participant
-    for j, name in enumerate(("lost share", "AU45 mean", "yaw sd")):
-        z = abs(diff[:, j].mean()) / (diff[:, j].std(ddof=1) / math.sqrt(len(diff)))
-        assert z < 4, f"{name}: live and watch differ ({z:.1f} SE)"
-    assert 0 < bg[:, 1, 0].mean() < 0.1  # the face is lost now and then, not often
-
-
-def test_live_frames_are_a_continuous_30_fps_openface_stream():
-    person = SimulatedParticipant(seed=3)
-    live = person.live(seed=1, start=123.4567)
-    parts = [live.frames_until(t) for t in np.arange(123.5, 140.0, 0.1)]
-    assert live.frames_until(139.0) is None  # nothing new before the horizon
-    f = FrameStream.concatenate([p for p in parts if p is not None])
-    assert f.timestamp[0] == pytest.approx(math.ceil(123.4567 * 30) / 30)
-    assert np.allclose(np.diff(f.timestamp), 1 / 30, atol=1e-6)
-    assert list(f.frame) == list(range(1, len(f) + 1))
-    ok = f.success
-    assert np.isnan(f.au_r[~ok]).all() and (f.au_r[ok] >= 0).all() and (f.au_r[ok] <= 5).all()
-    assert set(np.unique(f.au_c[ok])) <= {0.0, 1.0}
-
-
-def test_a_reaction_shows_after_its_event_with_the_nodes_lag():
-    model = ReactionModel(
-        react_prob=(1.0, 1.0, 1.0), anticipation_prob=0.0, latency_log_sd=0.0,
-        barely_reacting_share=0.0, expressiveness_beta=(50.0, 1.0), idle_smile_per_min=0.0,
-        idle_brow_per_min=0.0,
-    )  # fmt: skip
-    person = SimulatedParticipant(model, seed=1)
-    live = person.live(seed=0, start=0.0)
-    frames, announced = [], False
-    for t in np.arange(0.1, 12.0, 0.1):  # 0.1 s ticks, 0.3 s lag: the node's defaults
-        if not announced and t >= 5.0:
-            r = live.event(5.0, -5.0)
-            announced = True
-        part = live.frames_until(t - 0.3)
-        if part is not None:
-            frames.append(part)
-    f = FrameStream.concatenate(frames)
-    assert r is not None and r.onset == pytest.approx(5.0 + person.params.latency_median)
-    ts, au4 = f.timestamp, f.au_r[:, R["AU04_r"]]
-    during = (ts >= r.onset + 0.3) & (ts < r.onset + r.duration - 0.5) & f.success
-    before = (ts < 4.5) & f.success
-    if "eyebrow_frown" in r.gestures:
-        assert np.nanmean(au4[during]) > np.nanmean(au4[before]) + 1.0
-    assert ts[0] == 0.0 and np.allclose(np.diff(ts), 1 / 30, atol=1e-6)
-
-
 def test_flat_reactions_carry_no_information_about_the_reward():
     flat, sim = {c: [] for c in range(3)}, {c: [] for c in range(3)}
     rates = np.zeros((3, 2))
@@ -289,14 +297,14 @@ def test_flat_reactions_carry_no_information_about_the_reward():
         tl = _timeline(1000 + seed)
         person = SimulatedParticipant(seed=1000 + seed)
         for stats, informative in ((flat, False), (sim, True)):
-            frames, reactions = _live_frames(
-                person, tl, seed, chunk=1.0, lag=1.2, informative=informative
+            frames, live = _live_frames(
+                person, tl, seed, chunk=1.0, lag=person.lead, informative=informative
             )
             for c, v in _per_event(frames, tl).items():
                 if len(v):
                     stats[c].append(v)
             if not informative:
-                rates += _rates(reactions, tl)
+                rates += _rates(live.reactions, tl)
     flat = {c: np.concatenate(v) for c, v in flat.items()}
     sim = {c: np.concatenate(v) for c, v in sim.items()}
     for j, name in enumerate(("AU12", "AU04", "pitch energy")):
@@ -500,19 +508,24 @@ def test_a_binary_that_cannot_start_is_a_source_error(tmp_path):
 # --- sim source ----------------------------------------------------------------------------
 
 
-def test_sim_source_has_a_random_camera_origin_and_reacts_to_stimuli():
+def test_sim_source_films_from_0_and_reacts_to_stimuli():
     a, b = SimSource(seed=1, participant_seed=4), SimSource(seed=2, participant_seed=4)
-    assert a.clock.origin != b.clock.origin and a.clock.origin > 10
+    assert a.clock.origin == 0.0 and a.lead == 2.8 and a.now() < 5.0
+    # in a lockstep session its camera starts 0.5-3 s before the game, drawn from the seed
+    assert a.lockstep_offset != b.lockstep_offset and 0.5 <= a.lockstep_offset <= 3.0
+    assert SimSource(seed=1, offset=7.25).lockstep_offset == 7.25
     t = a.now()
-    assert t == pytest.approx(a.clock.origin, abs=1.0)
-    a.on_stimulus(Stimulus(camera_t=t, game_t=3.0, reward=6.0, object="passenger"))
+    a.on_stimulus(Stimulus(camera_t=t, game_t=3.0, reward=6.0, object="passenger", step=4))
+    a.on_stimulus(Stimulus(t, 3.0, 0.0, "road_block", step=4, kind="near_miss"))
     with pytest.raises(ValueError, match="not one of the reward classes"):
-        a.on_stimulus(Stimulus(camera_t=t, game_t=3.0, reward=2.5))
+        a.on_stimulus(Stimulus(camera_t=t, game_t=3.0, reward=2.5, step=5))
     frames = a.frames_until(t + 5)
     assert frames and frames[-1].timestamp <= t + 5 and a.frames_until(t + 5) == []
     assert "sim" in a.describe() and "flat" in SimSource(informative=False).describe()
     with pytest.raises(SourceError, match="--fps 0"):
         SimSource(fps=0)
+    with pytest.raises(SourceError, match="--camera-offset"):
+        open_source(SourceSpec("camera", device=0), camera_offset=1.0)
 
 
 # --- the face pipeline on a video file (camera:VIDEO) and a missing webcam -----------------

@@ -1,10 +1,17 @@
-"""The agent node: learns the reward ranking from the frames and events on the bus, and acts.
+"""The agent node: learns the reward ranking from the frames on the bus, and acts.
 
-It subscribes to the game's steps, events and end, and to the frame source's frames and clock
-offset; it publishes an ``Action`` for every ``Step`` (the next step's), a ``Prediction`` for
-every scored reward event and a ``BeliefState`` after every step and every belief update
-(see docs/protocol.md). The learning and the decisions are :class:`app.live.learner.OnlineLearner`;
-this module only wires it to zenoh.
+It subscribes to the game's steps and end (never to the participant's side, ``screen/*``:
+the rewards are not the agent's to know), and to the frame source's frames, clock offset and
+syncs; it publishes an ``Action`` for every ``Step`` (the next step's), a ``Prediction`` for
+every scored reward event and a ``BeliefState`` after every step (and, in real time, after
+every belief update; see docs/protocol.md). The learning and the decisions are
+:class:`app.live.learner.OnlineLearner`; this module only wires it to zenoh.
+
+In a lockstep session (``Step.lockstep``) the answer to step ``k`` waits until the frame
+source's ``Sync`` for step ``k`` and every frame it counts have arrived (at most
+``--sync-timeout`` real seconds; not at all while the frame source is gone), so the decision
+uses exactly the updates whose windows closed by then, at any speed. A decision taken without
+its sync is counted: that session is not reproducible.
 
 Threads: zenoh's callbacks only put the raw payloads into a queue; the thread that calls
 :func:`run` is the one worker, which decodes, owns the learner and publishes, so nothing races.
@@ -38,15 +45,16 @@ from app.argtypes import float_in
 from app.errors import CommandError
 from app.live.bus import BusConfig, Publishers, bus_config_from_args, open_session
 from app.live.learner import POLICIES, OnlineLearner
-from app.live.protocol import BeliefState, Keys, Prediction, encode
+from app.live.protocol import BeliefState, Keys, Prediction, Step, Sync, encode
 from app.live.signals import install_stop_signals
 from belief import N_HYPOTHESES, PRIOR_KINDS, check_distribution, prior_probs
 from reaction.events import ANCHOR_RULES
 from reaction.jsonfile import read_json
 
 NAME = "agent"
-SUBSCRIBED: tuple[str, ...] = ("step", "event", "frames", "offset", "end")
+SUBSCRIBED: tuple[str, ...] = ("step", "frames", "offset", "sync", "end")
 DEFAULT_END_GRACE = 3.0  # game seconds: the frames after the last step that its window needs
+DEFAULT_SYNC_TIMEOUT = 10.0  # real seconds a lockstep decision waits for the frame source
 _POLL_S = 0.1  # how often the worker looks at the stop flag while the queue is empty
 _LINGER_S = 0.3  # real seconds between the last publication and closing the session
 
@@ -90,6 +98,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="SECONDS",
         help="after End, wait this long (game time) for the frames the last events need"
         f" (default {DEFAULT_END_GRACE:g})",
+    )
+    g.add_argument(
+        "--sync-timeout",
+        type=float_in(0, 3600, lo_open=True),
+        default=DEFAULT_SYNC_TIMEOUT,
+        metavar="SECONDS",
+        help="in a lockstep session, real seconds a decision waits for the frame source's"
+        f" frames before it is taken without them (default {DEFAULT_SYNC_TIMEOUT:g})",
     )
     g.add_argument(
         "--record-inputs",
@@ -167,6 +183,7 @@ def run(args: argparse.Namespace) -> int:
         bus_config_from_args(args),
         time_scale=getattr(args, "time_scale", 1.0) or 1.0,
         end_grace=getattr(args, "end_grace", DEFAULT_END_GRACE),
+        sync_timeout=getattr(args, "sync_timeout", DEFAULT_SYNC_TIMEOUT),
     )
     import gc
 
@@ -210,6 +227,7 @@ class AgentNode:
         *,
         time_scale: float = 1.0,
         end_grace: float = DEFAULT_END_GRACE,
+        sync_timeout: float = DEFAULT_SYNC_TIMEOUT,
         log: TextIO | None = None,
     ) -> None:
         from app.live.protocol import Decoder
@@ -217,6 +235,7 @@ class AgentNode:
         self.learner, self.keys, self.bus = learner, keys, bus
         self.time_scale = float(time_scale)
         self.end_grace = float(end_grace)
+        self.sync_timeout = float(sync_timeout)
         self.log = log if log is not None else sys.stderr
         self.decoder = Decoder()
         self.sent: Counter[str] = Counter()
@@ -232,6 +251,14 @@ class AgentNode:
         self._ended: float | None = None  # monotonic time End was received
         self._last_step = False  # the episode's last step has been seen
         self.inputs: Any = None  # (topic, payload) -> None: records what the worker consumed
+        # lockstep: the step whose answer waits for the frame source, and since when
+        self._waiting: tuple[Step, float] | None = None
+        self._sync: Sync | None = None  # the frame source's newest sync
+        self._frames_in = 0  # frames received from the current frame source
+        self._syncs_seen = False  # the frame source speaks lockstep
+        self.unsynced = 0  # lockstep decisions taken without their sync
+        self._no_syncs = False  # the frame source let a whole timeout pass without a sync
+        self._last_lockstep = False  # the newest step's lockstep flag
 
     # --- callbacks (zenoh's threads): enqueue only -------------------------------------------
 
@@ -292,7 +319,9 @@ class AgentNode:
 
     def _loop(self, pubs: Publishers) -> None:
         while not self._stop.is_set():
-            if self._ended is not None and self._grace_over():
+            if self._waiting is not None:
+                self._decide_if_ready(pubs)
+            if self._ended is not None and self._waiting is None and self._end_over():
                 return
             try:
                 _, _, kind, payload = self._queue.get(timeout=_POLL_S)
@@ -313,25 +342,80 @@ class AgentNode:
             elif kind == "end":
                 if self._ended is None:
                     self._ended = time.monotonic()
+                    self._publish_predictions(pubs, self.learner.on_end(msg))
+            elif kind == "sync":
+                if self._sync is not None and msg.frames < self._sync.frames:
+                    self._frames_in = 0  # a restarted frame source counts afresh
+                self._sync, self._syncs_seen = msg, True
+            elif kind == "frames":
+                self._frames_in += len(msg)
+                self._publish_predictions(pubs, self.learner.on_frames(msg))
             else:
-                handler = {
-                    "event": self.learner.on_event,
-                    "frames": self.learner.on_frames,
-                    "offset": self.learner.on_offset,
-                }[kind]
-                self._publish_predictions(pubs, handler(msg))
+                self._publish_predictions(pubs, self.learner.on_offset(msg))
 
-    def _grace_over(self) -> bool:
-        """After End: done once no event waits for frames, or the grace has passed."""
+    def _end_over(self) -> bool:
+        """After End: done once no event waits for frames, or the grace has passed; in a
+        lockstep session once the frame source's final sync and its frames have come."""
         waited = time.monotonic() - (self._ended or 0.0)
+        if self._lockstep and self._expect_syncs():
+            done = self._sync is not None and self._sync.final and self._synced()
+            return done or waited >= self.sync_timeout
         return self.learner.pending == 0 or waited >= self.end_grace / self.time_scale
+
+    @property
+    def _lockstep(self) -> bool:
+        return self._last_lockstep
+
+    def _expect_syncs(self) -> bool:
+        """Whether to wait for the frame source: it is not gone, and it has sent a sync or
+        may still (it has not let a whole timeout pass without one)."""
+        return self.reaction_alive is not False and not self._no_syncs
+
+    def _synced(self) -> bool:
+        return self._sync is not None and self._frames_in >= self._sync.frames
 
     def _on_step(self, pubs: Publishers, msg: Any) -> None:
         self.step = max(self.step, msg.step)
         self.steps_seen += 1
         self._last_step = self._last_step or msg.last
+        self._last_lockstep = msg.lockstep
         if self.reaction_alive is False and self._gap_start is not None:
             self._gap_steps += 1
+        self._publish_predictions(pubs, self.learner.on_step(msg))
+        if msg.lockstep:
+            self._waiting = (msg, time.monotonic())
+            self._decide_if_ready(pubs)
+        else:
+            self._decide(pubs, msg)
+
+    def _decide_if_ready(self, pubs: Publishers) -> None:
+        """Lockstep: answer the waiting step once the frame source has answered it too (its
+        sync for that step and every frame it counts), it is gone, or the timeout passed."""
+        assert self._waiting is not None
+        step, since = self._waiting
+        sync = self._sync
+        answered = sync is not None and sync.step >= step.step and self._synced()
+        if self._expect_syncs() and not answered:
+            if time.monotonic() - since < self.sync_timeout:
+                return
+            self.unsynced += 1
+            if not self._syncs_seen:
+                self._no_syncs = True
+                print(
+                    f"{NAME}: the game runs lockstep but no frame source sent a sync within"
+                    f" {self.sync_timeout:g} s; deciding without waiting: this session is not"
+                    " reproducible",
+                    file=self.log,
+                    flush=True,
+                )
+        elif not self._expect_syncs() and self.reaction_alive is False:
+            self.unsynced += 1  # the frame source is gone: decide on the current belief
+        self._waiting = None
+        if self.inputs is not None:
+            self.inputs("decide", b'{"step":%d}' % step.step)
+        self._decide(pubs, step)
+
+    def _decide(self, pubs: Publishers, msg: Any) -> None:
         try:
             action = self.learner.decide(msg)
         except ValueError as e:  # the game's StepStateError: not a state of our level
@@ -346,7 +430,9 @@ class AgentNode:
     def _publish_predictions(self, pubs: Publishers, predictions: list[Prediction]) -> None:
         for p in predictions:
             self._publish_prediction(pubs, p)
-        if any(p.probs is not None for p in predictions):
+        # In lockstep the belief goes out with each decision only: what it holds then does
+        # not depend on when the frames arrived.
+        if any(p.probs is not None for p in predictions) and not self._lockstep:
             self._publish_belief(pubs)
 
     def _publish_prediction(self, pubs: Publishers, p: Prediction) -> None:
@@ -394,9 +480,16 @@ class AgentNode:
             return "-" if x is None else f"{x:.1f} ms"
 
         drops = self.decoder.summary()
+        if self._lockstep:
+            timing = f" lockstep, {self.unsynced} decisions without their sync;"
+        else:
+            timing = (
+                f" {st['late']} updates late (by up to {st['late_max_steps']} steps,"
+                f" {st['late_max_s']:.2f} s game time);"
+            )
         return (
             f"{NAME}: {self.steps_seen} steps, {self.sent['action']} actions;"
-            f" {st['events']} events, {st['usable']} scored, {st['unusable']} unusable;"
+            f" {st['events']} events, {st['usable']} scored, {st['unusable']} unusable;{timing}"
             f" event->belief latency p50 {ms(st['latency_p50_ms'])} p99 {ms(st['latency_p99_ms'])};"
             f" decision p99 {ms(st['decide_p99_ms'])};"
             f" reaction gaps {len(gaps)} ({sum(n or 0 for _, n in gaps)} steps);"

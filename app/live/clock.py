@@ -11,6 +11,7 @@ shortest round trip wins, and its error is at most half that round trip).
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -25,6 +26,11 @@ class SessionClock(CameraClock):
     def real_seconds(self, session_seconds: float) -> float:
         """How long ``session_seconds`` of this clock take in real time."""
         return session_seconds / self.time_scale
+
+    def set(self, t: float) -> None:
+        """Read ``t`` now and run on from there: a lockstep game holds its clock while it
+        waits for a late action, so game time never depends on how fast the machine is."""
+        self.start = time.monotonic() - (t - self.origin) / self.time_scale
 
 
 @dataclass(frozen=True)

@@ -5,12 +5,17 @@ feeds actions in with their arrival times and publishes what :class:`GameLoop` r
 timing rules are tested directly.
 
 Timing (game clock, seconds since the episode's start): the start state is ``Step(0)`` at 0;
-step ``k`` is due at ``k * period`` and its outcome is published then as ``Step(k)``. The
-agent answers ``Step(k)`` with ``Action(step=k + 1)``; that action counts if it arrived by
-``deadline(k + 1) = k * period + deadline_fraction * period`` (with the default fraction 1.0:
-by the time step ``k + 1`` is due). Otherwise the car keeps its direction (action 0) and the
-step is marked ``fallback``. A reward step's ``Event`` is emitted with the next step (``end`` =
-the next step's ``game_t``), or, for the last step, one period after it.
+step ``k + 1`` is due one period after step ``k`` - ``period``, or ``pickup_period`` when step
+``k`` took an object (the stage-1 replays held a pickup on screen longer) - and its outcome is
+published then as ``Step(k + 1)``. The agent answers ``Step(k)`` with ``Action(step=k + 1)``;
+that action counts if it arrived by ``deadline(k + 1)`` = step ``k``'s time plus
+``deadline_fraction`` of its period (with the default fraction 1.0: by the time step ``k + 1``
+is due). Otherwise the car keeps its direction (action 0) and the step is marked
+``fallback``. In a ``lockstep`` episode there is no deadline: the node waits for the action
+(bounded) and stamps every step with its due time, so game time is the same at any speed. A
+reward step's ``Event`` is emitted with the next step (``end`` = the next step's ``game_t``),
+or, for the last step, one period after it. What only the participant sees of a step (its
+reward, the earnings) is :meth:`GameLoop.screen`, apart from the ``Step``.
 
 Conversions between robotaxi's :class:`~robotaxi.rules.State` and the :class:`Step` message
 (``step_from_state`` / ``state_from_step``) live here too, so the agent side rebuilds the very
@@ -23,7 +28,7 @@ import math
 from collections import Counter
 from dataclasses import dataclass
 
-from app.live.protocol import OBJECT_NAMES, Action, End, Event, Step
+from app.live.protocol import OBJECT_NAMES, Action, End, Event, Screen, Step
 from robotaxi.env import RobotaxiEnv
 from robotaxi.episode import episode_seeds
 from robotaxi.level import OBJECT_TYPES, Heading, Level, ObjectType
@@ -51,11 +56,10 @@ def step_from_state(
     game_t: float,
     wall: float,
     action: int = KEEP,
-    reward: float = 0.0,
     picked: ObjectType | None = None,
     fallback: bool = False,
-    earnings: float = 0.0,
     last: bool = False,
+    lockstep: bool = False,
 ) -> Step:
     """The ``Step`` message for ``state`` (``state.t`` is the step number; 0 is the start).
 
@@ -67,9 +71,9 @@ def step_from_state(
     )
     return Step(
         step=int(state.t), game_t=float(game_t), wall=float(wall), action=int(action),
-        reward=float(reward), object=None if picked is None else OBJECT_CODES[picked],
-        fallback=bool(fallback), car=(int(y), int(x)), heading=HEADING_CODES[state.heading],
-        objects=objects, earnings=float(earnings), last=bool(last),
+        object=None if picked is None else OBJECT_CODES[picked], fallback=bool(fallback),
+        car=(int(y), int(x)), heading=HEADING_CODES[state.heading], objects=objects,
+        last=bool(last), lockstep=bool(lockstep),
     )  # fmt: skip
 
 
@@ -132,12 +136,14 @@ class StepOutcome:
 
 
 class GameLoop:
-    """One episode of ``steps`` steps at ``period`` seconds of game time a step.
+    """One episode of ``steps`` steps at ``period`` seconds of game time a step
+    (``pickup_period`` after a step that took an object; default ``period``).
 
     Usage: ``start()`` -> ``Step(0)``; then, until ``done``: offer each action received with
-    its arrival time (``offer``), and at ``due(k)`` call ``advance(game_t)`` -> step ``k``;
-    finally ``finish(game_t)`` -> the last step's event and ``End``. ``counts`` tallies
-    ``fallback``, ``late``, ``duplicate`` and ``other step`` actions.
+    its arrival time (``offer``), and at ``next_due`` call ``advance(game_t)`` -> step ``k``
+    (``screen()`` is what the participant sees of it); finally ``finish(game_t)`` -> the last
+    step's event and ``End``. ``counts`` tallies ``fallback``, ``late``, ``duplicate`` and
+    ``other step`` actions. ``lockstep``: no deadline (see the module).
     """
 
     def __init__(
@@ -147,6 +153,9 @@ class GameLoop:
         period: float = 0.75,
         seed: int | None = None,
         deadline: float = 1.0,
+        *,
+        pickup_period: float | None = None,
+        lockstep: bool = False,
     ) -> None:
         steps = level.step_limit if steps is None else steps
         if isinstance(steps, bool) or not isinstance(steps, int):
@@ -158,9 +167,13 @@ class GameLoop:
             )
         if not (math.isfinite(period) and period > 0):
             raise ValueError(f"--step-period must be a finite number > 0, got {period}")
+        pickup_period = period if pickup_period is None else pickup_period
+        if not (math.isfinite(pickup_period) and pickup_period > 0):
+            raise ValueError(f"--pickup-period must be a finite number > 0, got {pickup_period}")
         if not (math.isfinite(deadline) and 0 < deadline <= 1):
             raise ValueError(f"--deadline must be in (0, 1] (of the period), got {deadline}")
         self.level, self.steps, self.period, self.deadline_fraction = level, steps, period, deadline
+        self.pickup_period, self.lockstep = float(pickup_period), bool(lockstep)
         self.seed = seed
         self.env_seed, _ = episode_seeds(seed)  # the agent's seed belongs to the agent node
         self.env = RobotaxiEnv(level)
@@ -172,20 +185,43 @@ class GameLoop:
         self.ended: End | None = None
         self._action: Action | None = None  # accepted for step k + 1
         self._step_t: list[float] = []  # game_t of each published step (0 = the start)
+        self._due: list[float] = [0.0]  # due time of each step taken (0 = the start)
+        self._picked = False  # the last step taken took an object
+        self._reward = 0.0  # what the last step taken paid
         self._reward_step: StepResult | None = None  # the last step, if it paid a reward
 
     # -- timing --
+    def _period_after(self, k: int) -> float:
+        """How long step ``k``'s outcome stays the newest (known once step ``k`` is taken)."""
+        picked = self._picked if k == self.k else False
+        return self.pickup_period if picked else self.period
+
     def due(self, k: int) -> float:
-        """When step ``k`` is due (game time); absolute, so delays never accumulate."""
-        return k * self.period
+        """When step ``k`` is due (game time), absolute so that delays never accumulate:
+        ``k * period``; with a longer ``pickup_period``, known for the steps taken and the
+        next one only (it depends on what they take)."""
+        if self.pickup_period == self.period:
+            return k * self.period
+        if k <= self.k:
+            return self._due[k]
+        if k == self.k + 1:
+            return self._due[self.k] + self._period_after(self.k)
+        raise ValueError(f"step {k}'s time depends on steps not taken yet (now at {self.k})")
 
     def deadline(self, k: int) -> float:
         """The latest arrival (game time) at which an action for step ``k`` still counts."""
-        return (k - 1) * self.period + self.deadline_fraction * self.period
+        if self.lockstep:
+            return math.inf
+        return self.due(k - 1) + self.deadline_fraction * self._period_after(k - 1)
 
     @property
     def next_due(self) -> float:
         return self.due(self.k + 1)
+
+    @property
+    def has_action(self) -> bool:
+        """Whether an action for the next step has been accepted."""
+        return self._action is not None
 
     @property
     def done(self) -> bool:
@@ -198,7 +234,18 @@ class GameLoop:
             raise RuntimeError("the episode has started already")
         self.started = True
         self._step_t.append(float(game_t))
-        return step_from_state(self.state, game_t=game_t, wall=wall, last=False)
+        return step_from_state(
+            self.state, game_t=game_t, wall=wall, last=False, lockstep=self.lockstep
+        )
+
+    def screen(self) -> Screen:
+        """What only the participant sees of the last step published: its reward and the
+        earnings so far (the start: 0 and 0)."""
+        if not self.started:
+            raise RuntimeError("the episode has not started")
+        return Screen(
+            step=self.k, game_t=self._step_t[-1], reward=self._reward, earnings=self.earnings
+        )
 
     def offer(self, action: Action, arrived: float) -> str:
         """Take an action received at game time ``arrived``; returns how it was classed:
@@ -230,15 +277,19 @@ class GameLoop:
             self.counts["fallback"] += 1
         self._action = None
         event = self._take_event(end=game_t)
+        due = self.next_due
         result = self.env.step(action)
         self.k += 1
+        self._due.append(due)
+        self._picked = result.picked is not None
+        self._reward = float(result.reward)
         self.state = result.state
         self.earnings += result.reward
         self._step_t.append(float(game_t))
         self._reward_step = result if result.reward != 0 else None
         msg = step_from_state(
-            result.state, game_t=game_t, wall=wall, action=action, reward=result.reward,
-            picked=result.picked, fallback=fallback, earnings=self.earnings, last=self.done,
+            result.state, game_t=game_t, wall=wall, action=action, picked=result.picked,
+            fallback=fallback, last=self.done, lockstep=self.lockstep,
         )  # fmt: skip
         return StepOutcome(msg, event, result)
 
@@ -246,7 +297,7 @@ class GameLoop:
         """After the last step: its event (``end`` = its time + one period) and ``End``."""
         if not self.done:
             raise RuntimeError("finish() after the last step; use stop() to end early")
-        event = self._take_event(end=self._step_t[-1] + self.period)
+        event = self._take_event(end=self._step_t[-1] + self._period_after(self.k))
         self.ended = End(steps=self.k, game_t=float(game_t), reason="done")
         return event, self.ended
 
@@ -262,4 +313,4 @@ class GameLoop:
         t = self._step_t[-1]
         # A step published late (a loaded machine) still ends after it started.
         end = max(end, math.nextafter(t, math.inf))
-        return Event(step=r.state.t, t=t, end=end, object=OBJECT_CODES[r.picked], reward=r.reward)
+        return Event(step=r.state.t, t=t, end=end, object=OBJECT_CODES[r.picked])

@@ -5,11 +5,19 @@ Lifecycle: load the level and open the window (so a bad level or a missing displ
 error before anything starts), open the bus, declare the liveliness token ``alive/game`` and
 the ``game/clock`` queryable, wait until the ``--wait-for`` nodes' liveliness tokens exist and
 something subscribes to the steps, then start the game clock (game time 0 = ``Step(0)``) and
-run the episode as :class:`app.live.game_loop.GameLoop` says: step ``k`` at game time
-``k * period``, scheduled on those absolute due times so that delays never accumulate (a
-step whose time has passed runs at once). After the last step, one period later, the last
-step's event (if any) and ``End(reason="done")``; on SIGTERM/SIGINT (or the window closed)
-``End(reason="stopped")``. Exit 0 either way; 2 for a known error (the nodes never came).
+run the episode as :class:`app.live.game_loop.GameLoop` says: step ``k`` at its due game
+time, scheduled on those absolute times so that delays never accumulate (a step whose time
+has passed runs at once). Each step goes out as what only the participant sees
+(``screen/step``: reward, earnings) and then what everyone may know (``game/step``). After
+the last step, one period later, the last step's event (if any) and ``End(reason="done")``;
+on SIGTERM/SIGINT (or the window closed) ``End(reason="stopped")``. Exit 0 either way; 2 for
+a known error (the nodes never came).
+
+``--lockstep``: the session runs on game time alone. A step whose action has not arrived
+when it is due waits for it (up to ``--lockstep-timeout`` real seconds) with the game clock
+held, and every step is stamped with its due time: what happens then depends on the seed and
+the options only, never on the machine's speed. A step that still falls back breaks that
+promise; the summary says how many did.
 
 The clock queryable does not reply before the episode starts (there is no game time yet): a
 frame source gets no answer and asks again.
@@ -35,6 +43,7 @@ from app.live.clock import SessionClock
 from app.live.game_loop import LATE, GameLoop
 from app.live.protocol import Clock, Decoder, End, Keys, Message, check_session_id, encode
 from app.live.signals import install_stop_signals
+from app.timelines import PICKUP_PERIOD, STEP_PERIOD
 from robotaxi.level import builtin_levels, load_level
 
 STUDY_STEP_PERIOD = 0.75
@@ -85,12 +94,36 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         " period is this / --time-scale",
     )
     p.add_argument(
+        "--pickup-period",
+        type=float_in(0.0, 60.0, lo_open=True),
+        default=None,
+        metavar="SECONDS",
+        help="game seconds a step that took an object stays on screen (default: --step-period;"
+        f" the stage-1 replays ran at --step-period {STEP_PERIOD:g} --pickup-period"
+        f" {PICKUP_PERIOD:g})",
+    )
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="run on game time alone: a step waits for its action (and the agent for the"
+        " frame source's frames), so the same seed gives the same session at any speed",
+    )
+    p.add_argument(
+        "--lockstep-timeout",
+        type=float_in(0.0, 3600.0, lo_open=True),
+        default=30.0,
+        metavar="SECONDS",
+        help="with --lockstep: real seconds a step waits for its action before the car keeps"
+        " its direction (default 30)",
+    )
+    p.add_argument(
         "--deadline",
         type=float_in(0.0, 1.0, lo_open=True),
         default=1.0,
         metavar="FRACTION",
         help="an action for step k+1 counts if it arrives within FRACTION of a period after"
-        " step k (default 1.0: by the time step k+1 is due); else the car keeps its direction",
+        " step k (default 1.0: by the time step k+1 is due); else the car keeps its direction"
+        " (not with --lockstep: there the step waits)",
     )
     p.add_argument(
         "--headless",
@@ -181,6 +214,7 @@ class _Node:
         self.session: Any = None
         self.pubs: Publishers | None = None
         self._declared: list[Any] = []
+        self.held: list[float] = []  # lockstep: real seconds each late action was waited for
 
     # -- zenoh callbacks (zenoh's threads: keep them short, never raise) --
     def _on_action(self, sample: Any) -> None:
@@ -202,7 +236,7 @@ class _Node:
     def open(self) -> None:
         self.session = open_session(bus_config_from_args(self.args))
         self.pubs = Publishers(self.session)
-        for key in (self.keys.step, self.keys.event, self.keys.end):
+        for key in (self.keys.screen, self.keys.step, self.keys.event, self.keys.end):
             self.pubs.publisher(key, express=True)  # declared early: subscribers can match
         self._declared += [
             self.session.declare_subscriber(self.keys.action, self._on_action),
@@ -266,13 +300,15 @@ class _Node:
         return False
 
     # -- the episode --
-    def drain(self) -> None:
-        """Decode and offer every action received so far."""
+    def drain(self, wait: float = 0.0) -> None:
+        """Decode and offer every action received so far (waiting up to ``wait`` real seconds
+        for the first one)."""
         while True:
             try:
-                payload, arrived = self.inbox.get_nowait()
+                payload, arrived = self.inbox.get(timeout=wait) if wait else self.inbox.get_nowait()
             except queue.Empty:
                 return
+            wait = 0.0
             action = self.decoder.decode("action", payload)
             if action is not None:
                 self.loop.offer(action, arrived)
@@ -295,26 +331,58 @@ class _Node:
                 return True
             time.sleep(min(left, slice_))
 
+    def wait_for_action(self, due: float) -> bool:
+        """Lockstep: hold the game clock at ``due`` until the next step's action has come or
+        ``--lockstep-timeout`` has passed; False if stopped first."""
+        if self.loop.has_action:
+            return True
+        began = time.monotonic()
+        give_up = began + self.args.lockstep_timeout
+        while not self.loop.has_action and time.monotonic() < give_up:
+            if self.stop.is_set():
+                return False
+            if self.window is not None and not self.window.tick():
+                self.stop.set()
+                return False
+            self.drain(wait=_SLICE if self.window is None else 1.0 / _FPS)
+        self.held.append(time.monotonic() - began)
+        assert self.clock is not None
+        self.clock.set(due)  # the time waited never happened in the game
+        return True
+
+    def publish_step(self, out: Any) -> None:
+        """A step: the participant's side first (a simulated participant joins the two), then
+        what the agent may know, then the previous step's event."""
+        self.put(self.keys.screen, self.loop.screen())
+        self.put(self.keys.step, out.step)
+        self.put(self.keys.event, out.event)
+
     def run_episode(self) -> End:
         loop = self.loop
         self.clock = SessionClock(self.args.time_scale)
-        self.put(self.keys.step, loop.start(0.0, time.time()))
+        start = loop.start(0.0, time.time())
+        self.put(self.keys.screen, loop.screen())
+        self.put(self.keys.step, start)
         if self.window is not None:
             self.window.show(loop.state, 0.0)
         while not loop.done:
-            if not self.wait_until(loop.next_due):
+            due = loop.next_due
+            if not self.wait_until(due):
                 return self._stopped()
             self.drain()  # what came in during the last slice
-            out = loop.advance(self.clock.now(), time.time())
-            self.put(self.keys.step, out.step)  # the agent needs the step first
-            self.put(self.keys.event, out.event)
+            if loop.lockstep and not self.wait_for_action(due):
+                return self._stopped()
+            game_t = due if loop.lockstep else self.clock.now()
+            out = loop.advance(game_t, time.time())
+            self.publish_step(out)
             if self.window is not None:
                 r = out.result
                 self.window.show(r.state, loop.earnings, r.picked, r.reward)
         # The last step lasts one period too: then its event has ended.
-        if not self.wait_until(loop.due(loop.steps + 1)):
+        due = loop.due(loop.steps + 1)
+        if not self.wait_until(due):
             return self._stopped()
-        event, end = loop.finish(self.clock.now())
+        event, end = loop.finish(due if loop.lockstep else self.clock.now())
         self.put(self.keys.event, event)
         self.put(self.keys.end, end)
         return end
@@ -328,11 +396,17 @@ class _Node:
     def summary(self) -> str:
         c, loop = self.loop.counts, self.loop
         ignored = c["duplicate"] + c["other step"]
+        held = ""
+        if loop.lockstep:
+            longest = max(self.held, default=0.0)
+            held = f", lockstep: held {len(self.held)} steps (longest {longest:.3f} s real)"
+            if c["fallback"]:
+                held += f"; {c['fallback']} steps fell back: this session is not reproducible"
         return (
             f"game: {loop.k} steps ({loop.ended.reason if loop.ended else 'not started'}),"
             f" earnings {loop.earnings:+g}, {c['fallback']} fallbacks, {c[LATE]} late actions,"
             f" {ignored} ignored actions, {self.decoder.total_dropped() + self.overflow}"
-            " dropped payloads"
+            f" dropped payloads{held}"
         )
 
 
@@ -346,7 +420,10 @@ def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
         raise CommandError(
             "--steps", f"{steps} is more than level {level.name!r}'s limit of {level.step_limit}"
         )
-    loop = GameLoop(level, steps, args.step_period, args.seed, args.deadline)
+    loop = GameLoop(
+        level, steps, args.step_period, args.seed, args.deadline,
+        pickup_period=args.pickup_period, lockstep=args.lockstep,
+    )  # fmt: skip
     window = None if args.headless else _Window(level, steps, f"Robotaxi - {args.session}")
     if window is not None:
         window.show(loop.state, 0.0)  # the start state, while the other nodes come up

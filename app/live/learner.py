@@ -4,6 +4,11 @@ No zenoh, no threads and no I/O here: :mod:`app.live.agent_node` feeds the messa
 into an :class:`OnlineLearner` from one thread and publishes what it returns, so the rules are
 tested directly.
 
+The agent learns from faces only: what it reads of the game is the steps (the state, the
+action taken, what was hit) and the end; the rewards are on the participant's side of the
+protocol and never reach it. A reward event is the step that hit an object, shown from its
+``game_t`` until the next step's (or the end's).
+
 Alignment is by timestamps only. Frames are pushed into a :class:`StreamingExtractor`
 (camera clock); a reward event (game clock) waits in a queue until
 :meth:`EventScorer.ready` says that every frame its windows need has arrived, given the
@@ -12,6 +17,11 @@ camera-game clock offset, and is then scored by the one per-event path
 probabilities update the belief. Which events are ready is re-checked after every few frames
 pushed, so nothing depends on how frames were chunked into messages or on whether an event
 arrived before or after its frames.
+
+An update is late when a decision was taken without it although its windows had closed: its
+last frame (game time, plus the lag the frame source declares) was before the step decided
+on. A lockstep session (the node waits for the frame source's sync) has none; in real time
+each prediction says how many decisions it missed and by how much game time.
 
 Nothing blocks forever: an event whose frames were evicted from the extractor's buffer, or
 whose step has no frame (the frame source was down), is scored at once as unusable (a
@@ -31,6 +41,7 @@ draws. The salt keeps them apart from the game's, which a session seeds with the
 
 from __future__ import annotations
 
+import bisect
 import math
 import time
 from collections import Counter, deque
@@ -40,7 +51,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
-from app.live.protocol import Action, BeliefState, Event, Offset, Prediction, Step
+from app.live.protocol import Action, BeliefState, End, Offset, Prediction, Step
 from app.rankings import ranking_agent, set_agent_hypothesis
 from belief import Belief, choose_ranking, hypothesis_index
 from reaction.events import (
@@ -87,7 +98,8 @@ AGENT_SALT = 0xA6E27  # the agent's streams: never the game's children of the sa
 
 @dataclass
 class _Queued:
-    msg: Event
+    step: int
+    object: str
     event: PendingEvent
     queued_at: float
 
@@ -155,7 +167,10 @@ class OnlineLearner:
         self._next_offset: Offset | None = None  # measured on a new camera clock
         self._offset_at = -math.inf
         self._pending: list[_Queued] = []
-        self._seen_steps: set[int] = set()
+        self._last_seen: Step | None = None  # the newest step: its event ends with the next
+        self._lag = 0.0  # what the frame source says its frames trail its clock by
+        self._decided_t: list[float] = []  # game_t of each step decided on, in order
+        self._decided_steps: list[int] = []
         self._closed = False
         self._ended_at = -math.inf  # when the current extractor's stream ended
 
@@ -167,6 +182,7 @@ class OnlineLearner:
         self.counts: Counter[str] = Counter()
         self.latencies_ms: deque[float] = deque(maxlen=_LATENCY_KEEP)
         self.decide_ms: deque[float] = deque(maxlen=_LATENCY_KEEP)
+        self.late: list[tuple[int, float]] = []  # (decisions missed, game seconds) per late one
 
     # --- inputs ----------------------------------------------------------------------------
 
@@ -210,18 +226,33 @@ class OnlineLearner:
             out += self._score_ready()
         return out
 
-    def on_event(self, msg: Event) -> list[Prediction]:
-        """Queue a reward event; it is scored once the frames its windows need have arrived
-        (at once if they have, or if the stream has ended). A second event for the same step
-        is ignored (counted). The event's reward is never read: the agent learns from faces."""
-        if msg.step in self._seen_steps:
-            self.counts["duplicate events"] += 1
+    def on_step(self, msg: Step) -> list[Prediction]:
+        """A game step: if the step before it hit an object, that reward event is complete
+        (it ends now) and is queued; it is scored once the frames its windows need have
+        arrived (at once if they have, or if the stream has ended). Steps that are not newer
+        than the last one seen are ignored (counted)."""
+        last = self._last_seen
+        if last is not None and msg.step <= last.step:
+            self.counts["steps again"] += 1
             return []
-        self._seen_steps.add(msg.step)
+        self._last_seen = msg
+        if last is None or last.object is None:
+            return []
+        return self._queue_event(last, msg.game_t)
+
+    def on_end(self, msg: End) -> list[Prediction]:
+        """The game's end: the last step's event, if it hit an object, ends now."""
+        last = self._last_seen
+        if last is None or last.object is None or msg.game_t <= last.game_t:
+            return []
+        self._last_seen = None  # nothing more ends with a later step
+        return self._queue_event(last, msg.game_t)
+
+    def _queue_event(self, step: Step, end: float) -> list[Prediction]:
         self.counts["events"] += 1
-        # label stays None: the reward the participant saw is not the agent's to know
-        event = PendingEvent(t=msg.t, end=msg.end, object=msg.object)
-        self._pending.append(_Queued(msg, event, self._clock()))
+        assert step.object is not None
+        event = PendingEvent(t=step.game_t, end=end, object=step.object)
+        self._pending.append(_Queued(step.step, step.object, event, self._clock()))
         if self._closed:
             return self._score_all()
         return self._score_ready()
@@ -243,6 +274,7 @@ class OnlineLearner:
             self.counts["offsets for a new clock"] += 1
             return []
         self._offset = msg
+        self._lag = msg.lag
         self._offset_at = self._clock()
         if self._closed:
             return []
@@ -286,6 +318,9 @@ class OnlineLearner:
         self._last_action = Action(
             step=step.step + 1, action=action, ranking=ranking, decided_wall=float(self._wall())
         )
+        if not self._decided_steps or step.step > self._decided_steps[-1]:
+            self._decided_steps.append(step.step)
+            self._decided_t.append(step.game_t)
         self.counts["decisions"] += 1
         self.decide_ms.append((self._clock() - t0) * 1e3)
         return self._last_action
@@ -323,7 +358,11 @@ class OnlineLearner:
         def pct(x: np.ndarray, q: float) -> float | None:
             return float(np.percentile(x, q)) if x.size else None
 
+        late = np.array([n for n, _ in self.late], dtype=float)
         return {
+            "late": len(self.late),
+            "late_max_steps": int(late.max()) if late.size else 0,
+            "late_max_s": max((s for _, s in self.late), default=0.0),
             "events": self.counts["events"],
             "scored": self.counts["scored"],
             "usable": self.updates,
@@ -368,7 +407,7 @@ class OnlineLearner:
 
     @staticmethod
     def _ordered(queued: list[_Queued]) -> list[_Queued]:
-        return sorted(queued, key=lambda q: (q.event.t, q.msg.step))
+        return sorted(queued, key=lambda q: (q.event.t, q.step))
 
     def _score_ready(self) -> list[Prediction]:
         if self._offset is None or not self._pending:
@@ -400,9 +439,27 @@ class OnlineLearner:
         first = self._extractor.frames_seen - len(self._push_t)
         return self._push_t[min(max(index - first, 0), len(self._push_t) - 1)]
 
+    def _closed_at(self, q: _Queued) -> float | None:
+        """Game time at which the event's windows closed: their last frame, plus the lag the
+        frame source declares (None without an offset or a window)."""
+        if self._offset is None:
+            return None
+        ext = self._extractor
+        frames = self._scorer.anchor_frames(q.event, self._offset.offset, ext)
+        stamp = ext.timestamp_of(frames_needed(ext, frames) - 1) if frames else None
+        return None if stamp is None else stamp - self._offset.offset + self._lag
+
+    def _lateness(self, closed: float | None) -> tuple[int, float]:
+        """Decisions taken since the windows closed, and the game time since then."""
+        if closed is None or not self._decided_t:
+            return 0, 0.0
+        missed = len(self._decided_t) - bisect.bisect_left(self._decided_t, closed)
+        return (missed, self._decided_t[-1] - closed) if missed else (0, 0.0)
+
     def _score(self, q: _Queued) -> Prediction:
         self._pending.remove(q)
         since = self._ready_since(q)
+        late_steps, late_s = self._lateness(self._closed_at(q))
         if self._offset is None:
             probs, windows, dropped = None, 0, {NO_OFFSET: 1}
         else:
@@ -420,11 +477,15 @@ class OnlineLearner:
             self.updates += 1
         latency = max(0.0, (self._clock() - since) * 1e3)
         self.latencies_ms.append(latency)
+        if late_steps and probs is not None:
+            self.late.append((late_steps, late_s))
         return Prediction(
-            step=q.msg.step,
-            object=q.msg.object,
+            step=q.step,
+            object=q.object,
             probs=None if probs is None else tuple(float(p) for p in probs),  # type: ignore[arg-type]
             windows=int(windows),
             dropped=dropped,
-            latency_ms=float(latency),
+            late_steps=int(late_steps) if probs is not None else 0,
+            late_s=float(late_s) if probs is not None else 0.0,
+            wall_latency_ms=float(latency),
         )

@@ -1,11 +1,11 @@
-"""The wire protocol of a live session: the key space and every payload's codec (version 1).
+"""The wire protocol of a live session: the key space and every payload's codec (version 2).
 
 This module is the only place that knows how keys are spelt and how payloads are laid out;
 ``docs/protocol.md`` documents the same for programs written in any language. Nodes import
 only :class:`Keys`, the message classes, :func:`encode` and :class:`Decoder`.
 
 Every payload is versioned and carries its own timestamps. Low-rate topics are UTF-8 JSON
-objects with ``"v": 1``; facial-feature frames are a small binary layout (``FRAMES_MAGIC``,
+objects with ``"v": 2``; facial-feature frames are a small binary layout (``FRAMES_MAGIC``,
 little-endian). Decoding never raises: a payload that is not valid, has another version or
 holds a non-finite number is dropped and counted by :class:`Decoder`.
 
@@ -14,6 +14,14 @@ Clocks: the game node's clock (``game_t``, seconds since the episode's start, ad
 stamps frames. A frame at camera time ``c`` shows the participant at game time
 ``c - offset``; the frame source measures ``offset`` against the game's clock queryable and
 publishes it (:class:`Offset`).
+
+What the agent may know and what only the participant sees travel apart: ``game/*`` holds the
+state, the action taken and what was hit; ``screen/*`` the reward values and the score, which
+the agent never subscribes to (so an access rule can forbid it).
+
+A lockstep session (``Step.lockstep``) runs on game time alone: the frame source answers every
+step with the frames up to a camera time and a :class:`Sync` saying so, and the agent decides
+each step only once that has arrived, so the same seed gives the same session at any speed.
 """
 
 from __future__ import annotations
@@ -31,7 +39,7 @@ import numpy as np
 
 from reaction.schema import AU_C_COLUMNS, AU_R_COLUMNS, POSE_COLUMNS, Frame
 
-VERSION = 1
+VERSION = 2
 ROOT = "empathic"
 NODES: tuple[str, ...] = ("game", "reaction", "agent")
 _SESSION_RE = re.compile(r"[A-Za-z0-9_.-]{1,64}")
@@ -61,6 +69,10 @@ class Keys:
     @property
     def step(self) -> str:  # game -> all: one per step
         return self._k("game/step")
+
+    @property
+    def screen(self) -> str:  # game -> the participant's side: rewards and the score
+        return self._k("screen/step")
 
     @property
     def event(self) -> str:  # game -> all: one per reward event, once its step has ended
@@ -93,6 +105,10 @@ class Keys:
     @property
     def offset(self) -> str:  # frame source -> agent: camera clock - game clock
         return self._k("camera/offset")
+
+    @property
+    def sync(self) -> str:  # lockstep frame source -> agent: the frames sent so far
+        return self._k("camera/sync")
 
     def alive(self, node: str) -> str:  # liveliness token of a node
         return self._k(f"alive/{node}")
@@ -187,8 +203,8 @@ class Step(Message):
     ``state`` is what the agent plans the next action from: the car's cell ``[row, col]`` and
     heading (0 north, 1 east, 2 south, 3 west), and the objects on the map as
     ``[row, col, object]``. ``fallback``: no action arrived by the deadline, the car kept its
-    direction. ``object``/``reward``: what the car took in this step (the reward is for the
-    participant's screen and the logs; a learning agent must not read it).
+    direction. ``object``: what the car took in this step (its reward is on the participant's
+    side: :class:`Screen`). ``lockstep``: the session runs on game time alone (see the module).
     """
 
     kind: ClassVar[str] = "step"
@@ -196,14 +212,13 @@ class Step(Message):
     game_t: float
     wall: float  # the game machine's Unix time, for the logs
     action: int  # the action applied (0 keep, 1 left, 2 right); 0 at step 0
-    reward: float
     object: str | None
     fallback: bool
     car: tuple[int, int]
     heading: int
     objects: tuple[tuple[int, int, str], ...]
-    earnings: float
     last: bool  # the episode's final step
+    lockstep: bool = False
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Step:
@@ -219,8 +234,9 @@ class Step(Message):
             if not isinstance(o, list) or len(o) != 3:
                 raise ProtocolError("step: objects must be a list of [row, col, object]")
             objects.append((_int(o[0], "object row"), _int(o[1], "object col"), _object(o[2])))
-        if not isinstance(a["fallback"], bool) or not isinstance(a["last"], bool):
-            raise ProtocolError("step: fallback and last must be true or false")
+        lockstep = a.get("lockstep", False)
+        if not all(isinstance(x, bool) for x in (a["fallback"], a["last"], lockstep)):
+            raise ProtocolError("step: fallback, last and lockstep must be true or false")
         heading = _int(a["heading"], "heading")
         if heading > 3:
             raise ProtocolError("step: heading must be 0..3")
@@ -229,25 +245,43 @@ class Step(Message):
             raise ProtocolError("step: action must be 0, 1 or 2")
         return cls(
             step=_int(a["step"], "step"), game_t=_finite(a["game_t"], "game_t"),
-            wall=_finite(a["wall"], "wall"), action=action,
-            reward=_finite(a["reward"], "reward"), object=_object(a["object"]),
+            wall=_finite(a["wall"], "wall"), action=action, object=_object(a["object"]),
             fallback=a["fallback"], car=(_int(car[0], "car row"), _int(car[1], "car col")),
             heading=heading, objects=tuple(objects),  # type: ignore[arg-type]
-            earnings=_finite(a["earnings"], "earnings"), last=a["last"],
+            last=a["last"], lockstep=lockstep,
+        )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Screen(Message):
+    """What only the participant sees of step ``step`` (published just before its
+    :class:`Step`): the reward it paid (0 for none) and the episode's earnings so far."""
+
+    kind: ClassVar[str] = "screen"
+    step: int
+    game_t: float
+    reward: float
+    earnings: float
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Screen:
+        a = cls._take(d)
+        return cls(
+            _int(a["step"], "step"), _finite(a["game_t"], "game_t"),
+            _finite(a["reward"], "reward"), _finite(a["earnings"], "earnings"),
         )  # fmt: skip
 
 
 @dataclass(frozen=True)
 class Event(Message):
     """A reward event, published once its step has ended: the participant saw its outcome from
-    ``t`` until ``end`` (game clock). ``reward`` is what the participant was shown."""
+    ``t`` until ``end`` (game clock). Its reward is on the participant's side (:class:`Screen`)."""
 
     kind: ClassVar[str] = "event"
     step: int
     t: float
     end: float
     object: str
-    reward: float
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Event:
@@ -255,10 +289,7 @@ class Event(Message):
         t, end = _finite(a["t"], "t"), _finite(a["end"], "end")
         if end <= t:
             raise ProtocolError("event: end must come after t")
-        reward = _finite(a["reward"], "reward")
-        if reward == 0:
-            raise ProtocolError("event: a reward event has a non-zero reward")
-        return cls(_int(a["step"], "step", 1), t, end, _object(a["object"], optional=False), reward)  # type: ignore[arg-type]
+        return cls(_int(a["step"], "step", 1), t, end, _object(a["object"], optional=False))  # type: ignore[arg-type]
 
 
 @dataclass(frozen=True)
@@ -314,26 +345,55 @@ class Action(Message):
 class Offset(Message):
     """Camera clock minus game clock, as measured by the frame source: a frame at camera time
     ``c`` shows the participant at game time ``c - offset``. ``rtt``: the round trip of the
-    clock query it came from (its error is at most half of it)."""
+    clock query it came from (its error is at most half of it; 0 when the source follows the
+    game clock exactly). ``lag``: how many seconds the source's frames trail its clock by
+    design (a simulated participant's reactions may start before their event)."""
 
     kind: ClassVar[str] = "offset"
     offset: float
     rtt: float
     camera_t: float  # when it was measured, camera clock
+    lag: float = 0.0
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Offset:
         a = cls._take(d)
-        rtt = _finite(a["rtt"], "rtt")
-        if rtt < 0:
-            raise ProtocolError("offset: rtt must be >= 0")
-        return cls(_finite(a["offset"], "offset"), rtt, _finite(a["camera_t"], "camera_t"))
+        rtt, lag = _finite(a["rtt"], "rtt"), _finite(a.get("lag", 0.0), "lag")
+        if rtt < 0 or lag < 0:
+            raise ProtocolError("offset: rtt and lag must be >= 0")
+        return cls(_finite(a["offset"], "offset"), rtt, _finite(a["camera_t"], "camera_t"), lag)
+
+
+@dataclass(frozen=True)
+class Sync(Message):
+    """A lockstep frame source's answer to step ``step``: every frame it will ever send with
+    ``camera_t`` <= ``camera_t`` has been sent, ``frames`` in all since it started. ``final``:
+    its last answer, after the game's end."""
+
+    kind: ClassVar[str] = "sync"
+    step: int
+    camera_t: float
+    frames: int
+    final: bool = False
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Sync:
+        a = cls._take(d)
+        final = a.get("final", False)
+        if not isinstance(final, bool):
+            raise ProtocolError("sync: final must be true or false")
+        return cls(
+            _int(a["step"], "step"), _finite(a["camera_t"], "camera_t"),
+            _int(a["frames"], "frames"), final,
+        )  # fmt: skip
 
 
 @dataclass(frozen=True)
 class Prediction(Message):
     """The mapping's reading of one reward event: class probabilities (-5, -1, +6), or null
-    when no window was usable (``dropped`` says why)."""
+    when no window was usable (``dropped`` says why). ``late_steps``: decisions taken without
+    it although its windows had closed (0 in a lockstep session); ``late_s``: by how much game
+    time. ``wall_latency_ms``: the agent's processing time, a wall-clock figure."""
 
     kind: ClassVar[str] = "prediction"
     step: int
@@ -341,7 +401,9 @@ class Prediction(Message):
     probs: tuple[float, float, float] | None
     windows: int
     dropped: dict[str, int] = field(default_factory=dict)
-    latency_ms: float = 0.0  # from the last frame the event needed to the belief update
+    late_steps: int = 0
+    late_s: float = 0.0
+    wall_latency_ms: float = 0.0  # from the last frame the event needed to the belief update
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Prediction:
@@ -353,10 +415,14 @@ class Prediction(Message):
             for k, v in dropped.items()
         ):
             raise ProtocolError("prediction: dropped must map reasons to counts")
+        late_s = _finite(a.get("late_s", 0.0), "late_s")
+        if late_s < 0:
+            raise ProtocolError("prediction: late_s must be >= 0")
         return cls(
             _int(a["step"], "step", 1), _object(a["object"], optional=False),  # type: ignore[arg-type]
             probs, _int(a["windows"], "windows"), dropped,  # type: ignore[arg-type]
-            _finite(a.get("latency_ms", 0.0), "latency_ms"),
+            _int(a.get("late_steps", 0), "late_steps"), late_s,
+            _finite(a.get("wall_latency_ms", 0.0), "wall_latency_ms"),
         )  # fmt: skip
 
 
@@ -393,7 +459,8 @@ class BeliefState(Message):
 
 
 MESSAGES: dict[str, type[Message]] = {
-    m.kind: m for m in (Step, Event, End, Clock, Action, Offset, Prediction, BeliefState)
+    m.kind: m
+    for m in (Step, Screen, Event, End, Clock, Action, Offset, Sync, Prediction, BeliefState)
 }
 MAX_JSON_BYTES = 64 * 1024
 

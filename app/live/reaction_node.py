@@ -2,25 +2,29 @@
 
 Lifecycle: parse and open the source first (a missing replay file or OpenFace binary, or
 ``--source external``, is an error before anything starts), open the bus, declare the
-liveliness token ``alive/reaction``, subscribe to the game's steps and end, then loop:
+liveliness token ``alive/reaction``, subscribe to the game's steps, what the participant sees
+of them (``screen/step``: the rewards) and the end. What the participant sees becomes
+stimuli for the source, in step order: every reward event at its step's ``game_t`` and every
+near miss (the taxi passing right by an object without taking it, known one step later), on
+the camera clock (``+ offset``). The simulated participants react to them and to nothing
+else; a recording or a webcam ignores them. The first step says how the session runs:
 
-- measure the camera-to-game clock offset against the game's ``game/clock`` queryable
-  (Cristian's algorithm, :func:`app.live.clock.estimate_offset`): until the game answers (it
-  does once its episode has started), then again every ``--remeasure`` real seconds;
-  publish :class:`~app.live.protocol.Offset` each time (the best of the last few
-  measurements: the one with the shortest round trip);
-- every step with a non-zero reward is a stimulus shown at its ``game_t``: converted to the
-  camera clock (``+ offset``) and handed to the source (the simulated participants react to
-  it, and to nothing else; a recording or a webcam ignores it). Steps that come before the
-  first offset wait for it;
-- publish the frames up to ``now - --lag`` (camera clock) in one ``camera/frames`` message
-  per tick (``--batch`` camera seconds, at most 1024 frames a message). The lag lets a
-  simulated reaction start a little before the step that causes it reaches this node, so no
-  reaction to an event is cut (see :class:`reaction.simulator.LiveParticipant`).
+- **lockstep** (``Step.lockstep``; sources that can follow the game clock: ``sim``, ``flat``,
+  ``replay``): camera time is game time plus the source's own offset, published exactly
+  (``rtt`` 0). Each step is answered at once with the frames up to its camera time less
+  ``--lag`` and a :class:`~app.live.protocol.Sync` saying so; nothing depends on the clock,
+  so the frames are the same at any speed and on any machine;
+- **real time** (the others): measure the camera-to-game clock offset against the game's
+  ``game/clock`` queryable (Cristian's algorithm, :func:`app.live.clock.estimate_offset`)
+  until the game answers, then again every ``--remeasure`` real seconds, publishing the best
+  of the last few measurements; publish the frames up to ``now - --lag`` (camera clock) in
+  one ``camera/frames`` message per tick (``--batch`` camera seconds, at most 1024 frames).
 
-On ``End`` it keeps sending frames for ``--end-tail`` camera seconds (the last events'
-windows reach past the end), then the frames up to now (no lag), and exits 0;
-SIGTERM/SIGINT exit 0 too. Bad payloads are dropped and counted (one line to stderr on exit).
+``--lag`` (game seconds; default: the source's own, 2.8 s for a simulated participant, whose
+reaction may start that long before its event, 0 otherwise) keeps such reactions whole. On
+``End`` it sends the frames of ``--end-tail`` camera seconds more (the last events' windows
+reach past the end) and exits 0; SIGTERM/SIGINT exit 0 too. Bad payloads are dropped and
+counted (one line to stderr on exit).
 
 Run alone (e.g. on another machine): ``empathic node reaction --session ID ...``.
 """
@@ -29,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import math
 import queue
 import sys
 import threading
@@ -48,22 +53,27 @@ from app.live.protocol import (
     End,
     Keys,
     Offset,
+    Screen,
     Step,
+    Sync,
     encode,
     encode_frames,
 )
 from app.live.signals import install_stop_signals
+from app.timelines import NearMisses
 from reaction.schema import FPS, Frame
 from reaction.sources import FrameSource, SourceError, Stimulus, open_source, parse_source
 
-DEFAULT_LAG = 0.3
 DEFAULT_END_TAIL = 2.5  # a window reaches l * stride / fps = 2 s past its anchor
-"""Camera seconds between now and the newest frame published (see the module's doc)."""
+"""Camera seconds of frames sent after the game's end."""
+OFFSET_EVERY = 8
+"""Lockstep: the exact offset goes out again every this many steps, for late joiners."""
 INBOX_SIZE = 4096
 """Step/end payloads held between two looks of the loop; beyond it a flood is dropped."""
 _QUERY_TIMEOUT = 0.5  # real seconds one clock query waits for the game's reply
 _RETRY = 0.2  # real seconds between clock queries while the game does not answer
 _KEEP = 5  # measurements the published offset is the best of
+_POLL = 0.05  # real seconds the loop waits for a message before looking at the stop flag
 
 
 def _source_text(text: str) -> str:
@@ -100,6 +110,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="draws the simulated participant (default: --seed)",
     )
     p.add_argument(
+        "--camera-offset",
+        type=float_in(0.0, 3600.0),
+        default=None,
+        metavar="SECONDS",
+        help="sim and flat, in a lockstep session: how long before the game's start the"
+        " simulated camera starts (its clock minus the game clock; default drawn from --seed"
+        " within 0.5-3 s, as a stage-1 dataset draws its episodes')",
+    )
+    p.add_argument(
         "--end-tail",
         type=float_in(0.0, 10.0),
         default=DEFAULT_END_TAIL,
@@ -110,10 +129,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--lag",
         type=float_in(0.0, 10.0),
-        default=DEFAULT_LAG,
+        default=None,
         metavar="SECONDS",
-        help=f"camera seconds the published frames trail the clock (default {DEFAULT_LAG:g});"
-        " 2.8 keeps even the reactions a simulated participant anticipates whole",
+        help="game seconds the published frames trail the newest step (default: the"
+        " source's own: 2.8 for a simulated participant, whose reactions may start that long"
+        " before their event, so that none is cut; 0 for a recording or a camera)",
     )
     p.add_argument(
         "--batch",
@@ -154,6 +174,7 @@ class _Node:
 
     def __init__(self, args: argparse.Namespace, source: FrameSource) -> None:
         self.args, self.source = args, source
+        self.lag = source.lead if args.lag is None else float(args.lag)
         self.keys = Keys(args.session)
         self.decoder = Decoder()
         self.stop = threading.Event()
@@ -164,12 +185,19 @@ class _Node:
         self._declared: list[Any] = []
         self.estimates: deque[OffsetEstimate] = deque(maxlen=_KEEP)
         self.offset: OffsetEstimate | None = None
-        self.pending: list[Step] = []  # reward steps waiting for the first offset
-        self.seen_steps: set[int] = set()
+        # set by the first step, for a source that could follow the game clock
+        self.lockstep: bool | None = None if source.lockstep_offset is not None else False
+        self.steps: deque[Step] = deque()  # steps not yet shown to the source, in order
+        self.screens: dict[int, Screen] = {}  # the participant's side of those steps
+        self.last_step = -1
+        self.near_misses = NearMisses()
+        self.shown_t: dict[int, float] = {}  # game_t of the last steps shown (near misses)
+        self.synced_t = -math.inf  # every frame up to this camera time has been sent
         self.stimuli = 0
         self.refused: dict[str, int] = {}
         self.frames_sent = 0
         self.messages_sent = 0
+        self.synced = 0
         self.ended: End | None = None
 
     # -- zenoh callbacks (zenoh's threads: keep them short, never raise) --
@@ -189,8 +217,10 @@ class _Node:
         self.session = open_session(bus_config_from_args(self.args))
         self.pubs = Publishers(self.session)
         self.pubs.publisher(self.keys.frames)  # declared early: subscribers can match
+        self.pubs.publisher(self.keys.sync)  # not express: it must follow the frames it counts
         self.pubs.publisher(self.keys.offset, express=True)
         self._declared += [
+            self.session.declare_subscriber(self.keys.screen, self._inbox("screen")),
             self.session.declare_subscriber(self.keys.step, self._inbox("step")),
             self.session.declare_subscriber(self.keys.end, self._inbox("end")),
             self.session.liveliness().declare_token(self.keys.alive("reaction")),
@@ -208,7 +238,7 @@ class _Node:
                 self.session.close()
             self.session = None
 
-    # -- the clock offset --
+    # -- the clock offset (real time) --
     def _query_game_clock(self) -> float | None:
         """The game clock's reading, or None if the game does not answer."""
         try:
@@ -237,37 +267,110 @@ class _Node:
         if self.offset is None:
             _log(f"clock offset {best.offset:.6f} s (rtt {best.rtt * 1e3:.2f} ms camera time)")
         self.offset = best
-        self.put(self.keys.offset, encode(Offset(best.offset, best.rtt, best.local_t)), True)
+        self.publish_offset()
         return True
 
-    # -- steps and frames --
+    def publish_offset(self) -> None:
+        off = self.offset
+        assert off is not None
+        self.put(self.keys.offset, encode(Offset(off.offset, off.rtt, off.local_t, self.lag)), True)
+
+    # -- steps, stimuli and frames --
     def put(self, key: str, payload: bytes, express: bool = False) -> None:
         if self.pubs is not None:
             self.pubs.put(key, payload, express=express)
 
-    def drain(self) -> None:
-        """Decode what came in: reward steps become stimuli, End ends the node."""
+    def drain(self, wait: float = 0.0) -> None:
+        """Decode what came in (waiting up to ``wait`` real seconds for something) and show
+        the participant every step that can be shown."""
         while True:
             try:
-                kind, payload = self.inbox.get_nowait()
+                kind, payload = self.inbox.get(timeout=wait) if wait else self.inbox.get_nowait()
             except queue.Empty:
                 break
+            wait = 0.0
             msg = self.decoder.decode(kind, payload)
-            if msg is None:
-                continue
             if isinstance(msg, End):
                 self.ended = msg
-            elif isinstance(msg, Step) and msg.reward != 0 and msg.step not in self.seen_steps:
-                self.seen_steps.add(msg.step)
-                self.pending.append(msg)
-        if self.offset is not None and self.pending:
-            for step in self.pending:
-                self.stimulate(step)
-            self.pending.clear()
+            elif isinstance(msg, Screen):
+                if msg.step > self.last_step:
+                    self.screens[msg.step] = msg
+            elif isinstance(msg, Step) and msg.step > max(self.last_step, *self._queued()):
+                if self.lockstep is None:
+                    self._begin(msg)
+                elif msg.lockstep and not self.lockstep and not self.steps and self.last_step < 0:
+                    _log(
+                        f"the game runs --lockstep, but --source {self.args.source} runs in"
+                        " real time: this session will not be reproducible"
+                    )
+                self.steps.append(msg)
+        self.show_steps()
 
-    def stimulate(self, step: Step) -> None:
+    def _queued(self) -> list[int]:
+        return [s.step for s in self.steps] or [-1]
+
+    def _begin(self, first: Step) -> None:
+        """The first step says how the session runs."""
+        offset = self.source.lockstep_offset
+        self.lockstep = bool(first.lockstep and offset is not None)
+        if self.lockstep:
+            assert offset is not None
+            if first.step > 0:  # joining late: film from now on
+                self.source_skip(first.game_t + offset - self.lag)
+            self.offset = OffsetEstimate(offset=offset, rtt=0.0, local_t=first.game_t + offset)
+            _log(
+                f"lockstep: camera clock = game clock + {offset:g} s, frames {self.lag:g} s behind"
+            )
+
+    def source_skip(self, camera_t: float) -> None:
+        skip = getattr(self.source, "skip_to", None)
+        if skip is not None:
+            skip(camera_t)
+
+    def show_steps(self) -> None:
+        """Show the participant the queued steps, in order: a reward step waits for what its
+        screen showed (its reward); in real time every step waits for the clock offset."""
+        while self.steps and self.offset is not None:
+            step = self.steps[0]
+            screen = self.screens.get(step.step)
+            if step.object is not None and screen is None and self.ended is None:
+                return  # (after the end nothing more comes: it is shown without its reward)
+            self.steps.popleft()
+            self.screens.pop(step.step, None)
+            self.last_step = step.step
+            self.show(step, screen)
+
+    def show(self, step: Step, screen: Screen | None) -> None:
         assert self.offset is not None
-        stimulus = Stimulus(step.game_t + self.offset.offset, step.game_t, step.reward, step.object)
+        offset = self.offset.offset
+        head = (step.car[1], step.car[0])
+        objects = {(c, r): name for r, c, name in step.objects}
+        self.shown_t = {
+            step.step - 1: self.shown_t.get(step.step - 1, -1.0),
+            step.step: step.game_t,
+        }
+        self.stimulate_near_misses(self.near_misses.add(step.step, head, objects))
+        if step.object is not None and screen is not None and screen.reward != 0:
+            self.stimulate(Stimulus(
+                step.game_t + offset, step.game_t, screen.reward, step.object, step.step,
+            ))  # fmt: skip
+        if self.lockstep:
+            if step.step % OFFSET_EVERY == 0:
+                self.offset = OffsetEstimate(offset, 0.0, step.game_t + offset)
+                self.publish_offset()
+            self.publish_until(step.game_t + offset - self.lag)
+            self.put(self.keys.sync, encode(Sync(step.step, self.synced_t, self.frames_sent)))
+
+    def stimulate_near_misses(self, misses: list[tuple[int, str]]) -> None:
+        """The near misses of one step (the detector knows them a step late), shown at that
+        step's time; the ``j``-th of a step is keyed ``j``."""
+        assert self.offset is not None
+        for j, (step, name) in enumerate(misses):
+            t = self.shown_t.get(step, -1.0)
+            if t >= 0:
+                self.stimulate(Stimulus(t + self.offset.offset, t, 0.0, name, step, "near_miss", j))
+
+    def stimulate(self, stimulus: Stimulus) -> None:
         try:
             self.source.on_stimulus(stimulus)
             self.stimuli += 1
@@ -282,6 +385,18 @@ class _Node:
             self.put(self.keys.frames, encode_frames(batch))
             self.frames_sent += len(batch)
             self.messages_sent += 1
+        self.synced_t = max(self.synced_t, camera_t)
+
+    def finish(self) -> None:
+        """After the game's end: the last step's near misses and the frames of the tail."""
+        assert self.ended is not None and self.offset is not None
+        self.stimulate_near_misses(self.near_misses.finish())
+        end_t = self.ended.game_t + self.offset.offset + self.args.end_tail
+        self.publish_until(end_t)
+        if self.lockstep:
+            sync = Sync(self.last_step, self.synced_t, self.frames_sent, final=True)
+            self.put(self.keys.sync, encode(sync))
+        _log(f"session ended ({self.ended.reason}) after {self.ended.steps} steps")
 
     def loop(self) -> None:
         args = self.args
@@ -291,27 +406,37 @@ class _Node:
         waiting_logged = False
         tail_end: float | None = None
         while not self.stop.is_set():
+            if self.lockstep:  # driven by the steps alone
+                self.drain(wait=_POLL)
+                if self.ended is not None and not self.steps:
+                    self.finish()
+                    return
+                continue
+            if self.lockstep is None and self.ended is None:
+                self.drain(wait=_POLL)  # the first step says how the session runs
+                continue
             if time.monotonic() >= next_measure:
                 ok = self.measure()
                 next_measure = time.monotonic() + (args.remeasure if ok else _RETRY)
             self.drain()
             now = self.source.now()
-            if self.ended is not None:
+            if self.ended is not None and (self.offset is None or not self.steps):
                 # The camera keeps filming a moment after the last step: the windows of the
                 # final events need the frames that follow it (the agent waits for them).
                 if tail_end is None and now is not None:
                     tail_end = now + args.end_tail
-                if now is None or now >= tail_end:
-                    if now is not None:
-                        self.publish_until(now)  # the last frames, without the lag
-                    _log(f"session ended ({self.ended.reason}) after {self.ended.steps} steps")
+                if now is None or now >= tail_end or self.offset is None:
+                    if self.offset is not None:
+                        self.finish()
+                    else:
+                        _log(f"session ended ({self.ended.reason}) before any clock offset")
                     return
             if now is None:
                 if not waiting_logged:
                     _log("waiting for the source's first frame")
                     waiting_logged = True
             else:
-                self.publish_until(now - args.lag)
+                self.publish_until(now - self.lag)
             self.stop.wait(tick)
 
     def summary(self) -> str:
@@ -322,9 +447,13 @@ class _Node:
             counts["inbox full"] = self.overflow
         for reason, n in self.refused.items():
             counts[f"stimulus refused: {reason}"] = n
+        clipped = getattr(self.source, "clipped", 0)
+        cut = f", {clipped} reactions cut (--lag below {self.source.lead:g} s)" if clipped else ""
+        mode = {None: "", True: ", lockstep", False: ", real time"}[self.lockstep]
         return (
             f"reaction: {self.frames_sent} frames in {self.messages_sent} messages,"
-            f" {self.stimuli} stimuli, offset {offset}, dropped payloads {counts or 'none'}"
+            f" {self.stimuli} stimuli{cut}, offset {offset}{mode}, dropped payloads"
+            f" {counts or 'none'}"
         )
 
 
@@ -352,6 +481,7 @@ def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
         time_scale=float(getattr(args, "time_scale", 1.0) or 1.0),
         device=args.device,
         out_dir=None if args.openface_out is None else Path(args.openface_out),
+        camera_offset=args.camera_offset,
     )
     try:
         node = _Node(args, source)

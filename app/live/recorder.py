@@ -5,14 +5,16 @@ It runs inside ``empathic online`` (on the supervisor's zenoh session) or alone
 crash loses nothing already recorded:
 
 - ``steps.csv``: one row per game step - the step's outcome (``game_t``, ``wall``,
-  ``action``, ``fallback``, ``reward``, ``object``, ``earnings`` = the return so far) and the
-  agent's belief after it: the last ``BeliefState`` the agent published for that step
-  (``belief_step`` says which step's belief was used: the same step, or an earlier one
-  carried forward when the agent published none for it), its ``events``, ``map``,
-  ``ranking``, ``tied`` (the hypotheses tied for the MAP, space-separated), ``tau``
-  (Kendall's tau of the MAP ranking against the level's true ranking), ``entropy`` and
-  ``p0``..``p5`` (``belief.HYPOTHESES`` order, named in config.json);
-- ``predictions.jsonl``: one JSON object per ``Prediction`` (plus ``recv_wall``);
+  ``action``, ``fallback``, ``object``, and from what the participant's screen showed of it
+  ``reward`` and ``earnings`` = the return so far) and the agent's belief after it: the
+  last ``BeliefState`` the agent published for that step (``belief_step`` says which step's
+  belief was used: the same step, or an earlier one carried forward when the agent
+  published none for it), its ``events``, ``map``, ``ranking``, ``tied`` (the hypotheses
+  tied for the MAP, space-separated), ``tau`` (Kendall's tau of the MAP ranking against the
+  level's true ranking), ``entropy`` and ``p0``..``p5`` (``belief.HYPOTHESES`` order, named
+  in config.json);
+- ``predictions.jsonl``: one JSON object per ``Prediction`` (plus ``recv_wall``; the
+  wall-clock figures are the keys whose names hold ``wall``);
 - ``belief.csv``: every ``BeliefState``, as received;
 - ``events.log``: the session's events (node starts, exits, restarts, liveliness gaps,
   drops) and every line the nodes write, one line each, stamped with the wall time and the
@@ -20,8 +22,10 @@ crash loses nothing already recorded:
 - ``session.rrd``: the rerun recording (:mod:`app.live.viz`), the same per-step values.
 
 A row of ``steps.csv`` is final once the agent has published a belief for a later step (its
-beliefs come in order) or the session is over; the row and its rerun entry are written at
-the same moment from the same values.
+beliefs come in order) and the step's screen has come, or the session is over; the row and
+its rerun entry are written at the same moment from the same values. Only the ``wall``
+columns depend on the machine's clock: in a lockstep session everything else is the same
+for the same seed and options, at any speed.
 """
 
 from __future__ import annotations
@@ -49,6 +53,7 @@ from app.live.protocol import (
     Keys,
     Offset,
     Prediction,
+    Screen,
     Step,
 )
 from belief import HYPOTHESES, Hypothesis, kendall_tau
@@ -122,6 +127,7 @@ class StepTable:
 
     truth: Hypothesis | None
     _steps: dict[int, Step] = field(default_factory=dict)
+    _screens: dict[int, Screen] = field(default_factory=dict)
     _belief_steps: list[int] = field(default_factory=list)
     _beliefs: dict[int, BeliefState] = field(default_factory=dict)
     _last_belief_step: int = -1
@@ -129,6 +135,10 @@ class StepTable:
 
     def add_step(self, step: Step) -> list[dict[str, Any]]:
         self._steps[step.step] = step
+        return self._ready(ending=False)
+
+    def add_screen(self, screen: Screen) -> list[dict[str, Any]]:
+        self._screens[screen.step] = screen
         return self._ready(ending=False)
 
     def add_belief(self, b: BeliefState) -> list[dict[str, Any]]:
@@ -144,9 +154,9 @@ class StepTable:
     def _ready(self, ending: bool) -> list[dict[str, Any]]:
         rows = []
         for k in sorted(self._steps):
-            if not ending and k >= self._last_belief_step:
+            if not ending and (k >= self._last_belief_step or k not in self._screens):
                 break
-            rows.append(self._row(self._steps.pop(k)))
+            rows.append(self._row(self._steps.pop(k), self._screens.pop(k, None)))
         self.written += len(rows)
         return rows
 
@@ -154,16 +164,16 @@ class StepTable:
         i = bisect.bisect_right(self._belief_steps, k)
         return self._beliefs[self._belief_steps[i - 1]] if i else None
 
-    def _row(self, s: Step) -> dict[str, Any]:
+    def _row(self, s: Step, screen: Screen | None) -> dict[str, Any]:
         row: dict[str, Any] = {
             "step": s.step,
             "game_t": s.game_t,
             "wall": s.wall,
             "action": s.action,
             "fallback": s.fallback,
-            "reward": s.reward,
+            "reward": None if screen is None else screen.reward,
             "object": s.object or "",
-            "earnings": s.earnings,
+            "earnings": None if screen is None else screen.earnings,
             "last": s.last,
             "state": s,
         }
@@ -247,6 +257,8 @@ class EventLog:
 
 _KINDS = {
     "game/step": "step",
+    "screen/step": "screen",
+    "camera/sync": "sync",
     "game/event": "event",
     "game/end": "end",
     "agent/action": "action",
@@ -306,6 +318,8 @@ class SessionRecorder:
         self.alive_changed = threading.Condition()
         self._lost: dict[str, tuple[int, float]] = {}  # node -> (step, wall) it was lost at
         self._offset: Offset | None = None
+        self._rewards: dict[int, float] = {}  # what each reward step paid (the screen's)
+        self.late: list[tuple[int, float]] = []  # predictions applied late: (steps, game s)
         self._step_t: list[float] = []  # game_t of the steps seen, for placing frames
         self._step_info: list[tuple[int, float]] = []  # (step, wall) alongside
         self._queue: queue.Queue = queue.Queue()
@@ -373,6 +387,10 @@ class SessionRecorder:
             return
         if kind == "step":
             self._on_step(msg)
+        elif kind == "screen":
+            if msg.reward != 0:
+                self._rewards[msg.step] = msg.reward
+            self._write_rows(self.table.add_screen(msg))
         elif kind == "belief":
             self._on_belief(msg, wall)
         elif kind == "prediction":
@@ -432,11 +450,17 @@ class SessionRecorder:
         self.predictions += 1
         self._pred_f.write(json.dumps({"recv_wall": wall, **p.to_dict()}) + "\n")
         self._pred_f.flush()
+        if p.late_steps:
+            self.late.append((p.late_steps, p.late_s))
+        if self.viz is not None and p.probs is not None:
+            step, at = self._wall_of_game_t(self._step_t[-1] if self._step_t else 0.0, wall)
+            self.viz.log_update(step, at, len(self.late), p.late_steps)
 
     def _on_event(self, e: Event, wall: float) -> None:
-        text = f"step {e.step}: {e.object} {e.reward:+g}"
+        reward = self._rewards.get(e.step, 0.0)
+        text = f"step {e.step}: {e.object} {reward:+g}"
         if self.viz is not None:
-            self.viz.log_event(e.step, self._wall_of_game_t(e.t, wall)[1], text, e.reward)
+            self.viz.log_event(e.step, self._wall_of_game_t(e.t, wall)[1], text, reward)
 
     def _wall_of_game_t(self, g: float, default_wall: float) -> tuple[int, float]:
         """(step, wall) of game time ``g``: the last step shown by then, and its wall time
@@ -517,6 +541,9 @@ class SessionRecorder:
             "tied": len((last.get("tied") or "").split()),
             "events": last.get("events"),
             "predictions": self.predictions,
+            "late": len(self.late),
+            "late_max_steps": max((n for n, _ in self.late), default=0),
+            "late_max_s": max((s for _, s in self.late), default=0.0),
             "fallbacks": self.fallbacks,
             "dropped": self.decoder.total_dropped(),
         }

@@ -8,6 +8,9 @@ back from ``session.rrd``):
   carry no per-bar names);
 - ``/metrics/entropy``, ``/metrics/return`` (the earnings so far), ``/metrics/tau``
   (Kendall's tau of the MAP ranking against the level's true ranking);
+- ``/updates/late`` how many belief updates so far came after a decision that could have
+  used them, and ``/updates/late_steps`` by how many decisions each was late (a real-time
+  session; a lockstep session has none);
 - ``/game/frame`` the game as a JPEG every few steps (not every step: it is the heaviest);
 - ``/features/<name>`` head-pose and AU traces of the frames, ``/features/events`` a marker
   per reward event (its reward), ``/events`` and ``/log`` text logs.
@@ -66,6 +69,7 @@ def blueprint() -> Any:
                 rrb.TimeSeriesView(origin="/metrics/entropy", name="entropy (nats)"),
                 rrb.TimeSeriesView(origin="/metrics/return", name="return ($)"),
                 rrb.TimeSeriesView(origin="/metrics/tau", name="Kendall tau of the MAP"),
+                rrb.TimeSeriesView(origin="/updates", name="belief updates applied late"),
             ),
             rrb.Vertical(
                 rrb.TimeSeriesView(origin="/features", name="head pose and AUs, events"),
@@ -122,6 +126,12 @@ class SessionViz:
         rec.log("/metrics/entropy", rr.SeriesLines(names="entropy"), static=True)
         rec.log("/metrics/return", rr.SeriesLines(names="return"), static=True)
         rec.log("/metrics/tau", rr.SeriesLines(names="tau (MAP vs truth)"), static=True)
+        rec.log("/updates/late", rr.SeriesLines(names="late updates so far"), static=True)
+        rec.log(
+            "/updates/late_steps",
+            rr.SeriesPoints(names="decisions missed", markers="circle", marker_sizes=4.0),
+            static=True,
+        )
         for name in FEATURES:
             rec.log(f"/features/{name}", rr.SeriesLines(names=name), static=True)
         rec.log(
@@ -146,6 +156,12 @@ class SessionViz:
         rec.log("/metrics/return", rr.Scalars(float(row["earnings"])))
         if row.get("tau") is not None:
             rec.log("/metrics/tau", rr.Scalars(float(row["tau"])))
+
+    def log_update(self, step: int, wall: float, late_so_far: int, late_steps: int) -> None:
+        """A belief update: how many so far were late, and by how many decisions this one."""
+        self._time(step, wall)
+        self.rec.log("/updates/late", self.rr.Scalars(float(late_so_far)))
+        self.rec.log("/updates/late_steps", self.rr.Scalars(float(late_steps)))
 
     def wants_frame(self, step: int, last: bool) -> bool:
         return last or step % self.frame_every == 0

@@ -167,6 +167,7 @@ class LslMirror:
         self._lsl = load_pylsl()
         self.clock = ClockMap(self.config.time_scale)
         self._last_frame_t = -math.inf
+        self._screens: dict[int, tuple[float, float]] = {}  # step -> (reward, earnings)
         self.counts = {"frames": 0, "markers": 0, "belief": 0}
         self._frames = self._outlet("frames", "Face", FRAME_CHANNELS, "float32", True)
         self._markers = self._outlet("markers", "Markers", (("marker", "json", "Marker"),),
@@ -307,13 +308,18 @@ class LslMirror:
 
     def on_message(self, kind: str, msg: Any, wall: float) -> None:
         """A live-protocol message (decoded by the recorder), received at Unix time ``wall``."""
-        if kind == "step":
+        if kind == "screen":  # what the participant saw of a step: it comes before the step
+            self._screens[msg.step] = (msg.reward, msg.earnings)
+        elif kind == "step":
             d = msg.to_dict()
             for k in ("v", "kind", "step", "game_t"):
                 d.pop(k)
-            self.push_step(msg.step, msg.game_t, **d)  # its own wall: when it was shown
+            reward, earnings = self._screens.get(msg.step, (None, None))
+            # its own wall: when it was shown
+            self.push_step(msg.step, msg.game_t, reward=reward, earnings=earnings, **d)
         elif kind == "event":
-            self.push_event(msg.step, msg.t, msg.object, msg.reward, end=msg.end)
+            reward, _ = self._screens.pop(msg.step, (0.0, None))
+            self.push_event(msg.step, msg.t, msg.object, reward, end=msg.end)
         elif kind == "end":
             t = self.clock.game_to_lsl(msg.game_t)
             self.push_marker(

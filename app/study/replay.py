@@ -40,6 +40,7 @@ from typing import TYPE_CHECKING, Any, BinaryIO
 
 import numpy as np
 
+from app.live.protocol import VERSION as PROTOCOL_VERSION
 from belief import HYPOTHESES, Belief, Hypothesis, choose_ranking, kendall_tau
 from reaction.events import DROP_REASONS, Anchors, EventScorer, check_anchors
 from reaction.schema import FrameStream
@@ -59,10 +60,12 @@ class ReplayError(ValueError):
 INPUTS_FILE = "agent_inputs.bin"
 """The agent node's input log in a session folder (``--record-inputs``)."""
 INPUTS_MAGIC = b"EMPI"
-INPUTS_VERSION = 1
+INPUTS_VERSION = 2  # 2: protocol version 2's messages, with the lockstep decisions marked
 _INPUTS_HEADER = struct.Struct("<4sH")  # magic, version
 _RECORD = struct.Struct("<BId")  # topic code, payload length, arrival wall time
-TOPICS: tuple[str, ...] = ("step", "event", "frames", "offset", "end")
+TOPICS: tuple[str, ...] = ("step", "event", "frames", "offset", "end", "sync", "decide")
+"""The topics of the log; ``decide`` (payload ``{"step": k}``) marks where a lockstep agent
+answered step ``k``, which it does once the frame source's sync has come."""
 _CODE = {t: i + 1 for i, t in enumerate(TOPICS)}
 _TOPIC = {i + 1: t for i, t in enumerate(TOPICS)}
 
@@ -118,6 +121,20 @@ def _open_new_log(path: Path, replace: bool) -> BinaryIO:
     return os.fdopen(fd, "wb", buffering=0)
 
 
+def messages_protocol(messages: Sequence[tuple[str, bytes, float]]) -> int | None:
+    """The live protocol's version of a session's messages (that of its first JSON one), or
+    None when there is none to tell."""
+    for topic, payload, _ in messages:
+        if topic in ("frames", "decide"):
+            continue
+        try:
+            v = json.loads(payload.decode("utf-8")).get("v")
+        except (UnicodeDecodeError, ValueError, AttributeError):
+            continue
+        return v if isinstance(v, int) and not isinstance(v, bool) else None
+    return None
+
+
 def read_input_log(path: str | Path) -> list[tuple[str, bytes, float]]:
     """The messages of an agent input log as ``(topic, payload, wall)``. A record cut short
     at the end (the agent was killed mid-write) is left out; anything else that does not fit
@@ -135,7 +152,10 @@ def read_input_log(path: str | Path) -> list[tuple[str, bytes, float]]:
     if magic != INPUTS_MAGIC:
         raise ReplayError(f"{p}: not an agent input log (no {INPUTS_MAGIC.decode()} header)")
     if version != INPUTS_VERSION:
-        raise ReplayError(f"{p}: agent input log version {version}; this reads {INPUTS_VERSION}")
+        old = " (recorded before the live protocol's version 2)" if version < INPUTS_VERSION else ""
+        raise ReplayError(
+            f"{p}: agent input log version {version}{old}; this reads {INPUTS_VERSION}"
+        )
     out, at = [], _INPUTS_HEADER.size
     while at + _RECORD.size <= len(data):
         code, n, wall = _RECORD.unpack_from(data, at)
@@ -378,29 +398,45 @@ STREAM_CHUNK = 3
 """Frames per message in the stream engine (the live reaction node's usual size)."""
 
 
+def timeline_messages(timeline: Timeline) -> tuple[list[Any], Any]:
+    """The game's ``Step`` messages of a recorded timeline (what an agent reads of it: the
+    times and the objects taken; no state: these are for scoring, not for acting) and its
+    ``End``."""
+    from app.live.protocol import End, Step
+
+    def step(k: int, t: float, obj: str | None) -> Step:
+        return Step(
+            step=k, game_t=t, wall=0.0, action=0, object=obj, fallback=False, car=(1, 1),
+            heading=0, objects=(), last=k == len(timeline.steps),
+        )  # fmt: skip
+
+    steps = [step(0, timeline.start, None)]
+    steps += [step(i + 1, s.t, s.object) for i, s in enumerate(timeline.steps)]
+    return steps, End(steps=len(timeline.steps), game_t=timeline.end, reason="done")
+
+
 def _score_stream(rec: Recording, model: MappingModel, anchors: Anchors) -> list[EventResult]:
     from app.live.learner import OnlineLearner
-    from app.live.protocol import Event, Offset
+    from app.live.protocol import Offset
 
     learner = OnlineLearner(model, "8x8-blank", None, anchors=anchors, seed=0)
     offset = rec.timeline.clock_offset
     frames = list(rec.frames.frames())
     first = frames[0].timestamp if frames else 0.0
     predictions = learner.on_offset(Offset(offset, 0.0, first))
-    # the game publishes an event once its step has ended: at camera time end + offset
-    queue = sorted(rec.timeline.events(), key=lambda e: e.end)
-    info = {e.step: e for e in queue}
+    # the game publishes a step when its outcome appears: at camera time game_t + offset
+    steps, end = timeline_messages(rec.timeline)
     k = 0
     for i in range(0, len(frames), STREAM_CHUNK):
         chunk = frames[i : i + STREAM_CHUNK]
-        while k < len(queue) and queue[k].end + offset <= chunk[0].timestamp:
-            e = queue[k]
-            predictions += learner.on_event(Event(e.step + 1, e.t, e.end, e.object, e.reward))
+        while k < len(steps) and steps[k].game_t + offset <= chunk[0].timestamp:
+            predictions += learner.on_step(steps[k])
             k += 1
         predictions += learner.on_frames(chunk)
-    for e in queue[k:]:
-        predictions += learner.on_event(Event(e.step + 1, e.t, e.end, e.object, e.reward))
-    predictions += learner.close()
+    for s in steps[k:]:
+        predictions += learner.on_step(s)
+    predictions += learner.on_end(end) + learner.close()
+    info = {e.step: e for e in rec.timeline.events()}
     out = []
     for p in predictions:
         e = info[p.step - 1]
@@ -485,10 +521,13 @@ def replay_agent(
     label: str = "online",
     source: str = "",
     prior: Belief | Sequence[float] | None = None,
+    score: float = 0.0,
 ) -> EpisodeReplay:
     """Feed a live agent's consumed messages, in its order, to a new learner the way
-    ``AgentNode`` does; the beliefs it publishes are the trajectory. ``prior`` overrides the
-    session's (then the replay answers "what if", and no longer reproduces the session)."""
+    ``AgentNode`` does (a lockstep step is answered where the log's ``decide`` says); the
+    beliefs it publishes are the trajectory. ``prior`` overrides the session's (then the
+    replay answers "what if", and no longer reproduces the session). ``score``: the session's
+    return, which the agent never saw (the store or the session folder has it)."""
     from app.live.learner import OnlineLearner
     from app.live.protocol import Decoder
     from app.live.recorder import true_hypothesis
@@ -509,7 +548,7 @@ def replay_agent(
     decoder = Decoder()
     trajectory: list[BeliefPoint] = []
     results: dict[int, EventResult] = {}
-    seen_events: dict[int, Any] = {}
+    step_t: dict[int, float] = {}  # game_t of every step: an event's time is its step's
     state = {"step": 0}
     last_step = None
     frames = 0
@@ -521,10 +560,10 @@ def replay_agent(
 
     def take(predictions: list) -> None:
         for p in predictions:
-            e = seen_events.get(p.step)
+            t = step_t.get(p.step, math.nan)
             results[p.step] = EventResult(
                 p.step,
-                e.t if e is not None else math.nan,
+                t,
                 p.object,
                 None,
                 p.probs,
@@ -532,31 +571,44 @@ def replay_agent(
                 dict(p.dropped),
             )
 
+    waiting = None  # a lockstep step, answered where the agent's log says it was
     for topic, payload, _wall in messages:
+        if topic == "decide":
+            if waiting is not None:
+                with contextlib.suppress(ValueError):  # as the node: a bad step is dropped
+                    learner.decide(waiting)
+                    publish()
+                waiting = None
+            continue
         msg = decoder.decode(topic, payload)
         if msg is None:
             continue
         if topic == "step":
             state["step"] = max(state["step"], msg.step)
             last_step = msg
+            step_t.setdefault(msg.step, msg.game_t)
+            take(learner.on_step(msg))
+            if msg.lockstep:
+                waiting = msg
+                continue
             try:
                 learner.decide(msg)
             except ValueError:  # as the node: a step that does not fit the level is dropped
                 continue
             publish()
-        elif topic == "end":
+        elif topic == "sync":
             continue
         else:
-            if topic == "event":
-                seen_events.setdefault(msg.step, msg)
-                predictions = learner.on_event(msg)
+            if topic == "end":
+                predictions = learner.on_end(msg)
             elif topic == "frames":
                 frames += len(msg)
                 predictions = learner.on_frames(msg)
             else:
                 predictions = learner.on_offset(msg)
             take(predictions)
-            if any(p.probs is not None for p in predictions):
+            lockstep = last_step is not None and last_step.lockstep
+            if any(p.probs is not None for p in predictions) and not lockstep:
                 publish()
     take(learner.close())
     publish()
@@ -569,7 +621,7 @@ def replay_agent(
         trajectory=trajectory,
         truth=None if truth is None else truth.index,
         steps=0 if last_step is None else last_step.step,
-        score=0.0 if last_step is None else float(last_step.earnings),
+        score=float(score),
         duration=0.0 if last_step is None else float(last_step.game_t),
         frames=frames,
         info={
@@ -884,6 +936,7 @@ def iter_chunks(seq: Sequence[Any], n: int) -> Iterator[Sequence[Any]]:
 
 __all__ = [
     "DROP_REASONS",
+    "PROTOCOL_VERSION",
     "AgentSettings",
     "BeliefPoint",
     "EpisodeReplay",
@@ -893,6 +946,7 @@ __all__ = [
     "ReplayError",
     "csv_recording",
     "dataset_recordings",
+    "messages_protocol",
     "read_input_log",
     "replay_agent",
     "replay_recording",
@@ -912,12 +966,15 @@ def store_online_session(
     level: str,
     seed: int | None,
     source: str,
+    screens: dict[int, tuple[float, float]] | None = None,
     status: str = "done",
 ) -> tuple[int, int]:
     """Record a live session into the store from its agent's consumed messages: a session of
     kind "online" with one episode holding the raw messages (in the agent's order, for exact
-    replay) and, decoded from them, the steps, reward events, frames and clock offsets.
-    Returns ``(session id, episode id)``."""
+    replay) and, decoded from them, the steps, reward events, frames and clock offsets. The
+    agent never saw the rewards: ``screens`` gives each step's ``(reward, earnings)`` as the
+    participant's screen showed them (the session's steps.csv). Returns ``(session id,
+    episode id)``."""
     from app.live.protocol import Decoder
     from app.study import store as store_module
 
@@ -929,25 +986,27 @@ def store_online_session(
         paid=False,
     )  # fmt: skip
     decoder = Decoder()
-    last = None
+    screens = screens or {}
+    last, earnings = None, 0.0
     offset = None
     for topic, payload, wall in messages:
         store.add_message(eid, topic, payload, wall)
+        if topic == "decide":
+            continue
         msg = decoder.decode(topic, payload)
         if msg is None:
             continue
         if topic == "step":
             last = msg
+            reward, earnings = screens.get(msg.step, (0.0, earnings))
             state = {
                 "car": list(msg.car), "heading": msg.heading,
                 "objects": [list(o) for o in msg.objects], "fallback": msg.fallback,
-                "earnings": msg.earnings, "wall": msg.wall, "last": msg.last,
+                "earnings": earnings, "wall": msg.wall, "last": msg.last,
             }  # fmt: skip
-            store.add_step(
-                eid, msg.step, msg.game_t, str(msg.action), msg.reward, msg.object, state
-            )
-        elif topic == "event":
-            store.add_event(eid, msg.step, msg.t, msg.object, msg.reward, reward_class(msg.reward))
+            store.add_step(eid, msg.step, msg.game_t, str(msg.action), reward, msg.object, state)
+            if msg.object is not None and reward != 0:
+                store.add_event(eid, msg.step, msg.game_t, msg.object, reward, reward_class(reward))
         elif topic == "frames" and msg:
             store.add_frames(eid, msg)
         elif topic == "offset":
@@ -955,9 +1014,7 @@ def store_online_session(
             offset = msg.offset
     if offset is not None:
         store.set_clock_offset(eid, offset)
-    store.finish_episode(
-        eid, steps=0 if last is None else last.step, earnings=0.0 if last is None else last.earnings
-    )
+    store.finish_episode(eid, steps=0 if last is None else last.step, earnings=earnings)
     store.finish_session(sid, status)
     return sid, eid
 
@@ -1050,5 +1107,21 @@ def finish_online_store(
         return store_online_session(
             store, pid, messages, stored, level=settings.level, seed=settings.seed,
             source=str((config.get("options") or {}).get("source", "")),
-            status="aborted" if interrupted else "done",
+            screens=read_screens(out / "steps.csv"), status="aborted" if interrupted else "done",
         )  # fmt: skip
+
+
+def read_screens(steps_csv: Path) -> dict[int, tuple[float, float]]:
+    """Each step's ``(reward, earnings)`` from a session's steps.csv (what the participant's
+    screen showed; empty where the file is missing or a row is unreadable)."""
+    out: dict[int, tuple[float, float]] = {}
+    try:
+        with open(steps_csv, newline="", encoding="utf-8") as f:
+            for row in csv.DictReader(f):
+                with contextlib.suppress(KeyError, TypeError, ValueError):
+                    reward, earnings = float(row["reward"]), float(row["earnings"])
+                    if math.isfinite(reward) and math.isfinite(earnings):
+                        out[int(row["step"])] = (reward, earnings)
+    except OSError:
+        pass
+    return out
