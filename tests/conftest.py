@@ -15,6 +15,22 @@ FIXTURES = Path(
 )
 
 
+ON_CI = os.environ.get("CI", "").lower() == "true"
+
+if ON_CI:
+    # CI installs every dependency pyproject.toml declares (the package and its test extra):
+    # an import that fails there is a broken install, never a reason to skip quietly.
+    _importorskip = pytest.importorskip
+
+    def _import_or_fail(modname: str, minversion: str | None = None, reason: str | None = None):
+        try:
+            return _importorskip(modname, minversion=minversion, reason=reason)
+        except pytest.skip.Exception as e:
+            pytest.fail(f"CI=true: {modname} cannot be imported ({e}); it is a declared dependency")
+
+    pytest.importorskip = _import_or_fail
+
+
 def fixture_path(*parts: str) -> Path:
     """The path of a shared fixture; skip (or, on CI, fail) when it is not there."""
     path = FIXTURES.joinpath(*parts)
@@ -23,7 +39,7 @@ def fixture_path(*parts: str) -> Path:
             f"fixture {'/'.join(parts)} not found under {FIXTURES}: the original study's"
             " recordings live beside the checkout in ../shared/fixtures (or set EMPATHIC_FIXTURES)"
         )
-        if os.environ.get("CI", "").lower() == "true":
+        if ON_CI:
             pytest.fail(reason)
         pytest.skip(reason)
     return path

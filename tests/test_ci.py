@@ -24,3 +24,34 @@ def test_ci_exports_ci_true_before_the_tests_run():
     test_line = next(i for i, ln in enumerate(lines) if "pytest" in ln and not ln.startswith("#"))
     exports = [i for i, ln in enumerate(lines) if re.fullmatch(r"export CI=true\b.*", ln)]
     assert exports and exports[0] < test_line, "a fresh clone would skip the fixture tests"
+
+
+def _pytest_on(tmp_path: Path, source: str, ci: str | None) -> tuple[int, str]:
+    """Run pytest on one test file with the project's conftest, CI set as given."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+
+    shutil.copy(ROOT / "tests" / "conftest.py", tmp_path / "conftest.py")
+    (tmp_path / "test_it.py").write_text(source)
+    env = {k: v for k, v in os.environ.items() if k != "CI"}
+    if ci is not None:
+        env["CI"] = ci
+    run = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rs", str(tmp_path)],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    return run.returncode, run.stdout + run.stderr
+
+
+def test_on_ci_a_missing_declared_dependency_fails_instead_of_skipping(tmp_path):
+    source = (
+        "import pytest\n"
+        "def test_it():\n"
+        "    pytest.importorskip('no_such_module_empathic', reason='not installed')\n"
+    )
+    code, out = _pytest_on(tmp_path, source, ci=None)
+    assert code == 0 and "1 skipped" in out, out
+    code, out = _pytest_on(tmp_path, source, ci="true")
+    assert code == 1 and "1 failed" in out and "a declared dependency" in out, out
