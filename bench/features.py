@@ -1,4 +1,6 @@
-"""Feature-extraction speed and memory. Run: python bench/features.py [--minutes M] [--csv-mb MB]
+"""Feature-extraction speed and memory.
+
+Run: python bench/features.py [--minutes M] [--repeats R] [--csv-mb MB] [--quick]
 
 Speed: a simulated 30 fps recording (OpenFace schema, with lost faces) goes through the batch
 path (a whole recording) and the streaming path (frame by frame, as live); prints the median
@@ -8,6 +10,9 @@ Memory (``--csv-mb``): writes an OpenFace-like CSV of about that size (with the 
 and gaze columns a real FeatureExtraction file has, so a megabyte holds as many frames as in
 a real one) into a temporary folder, runs ``empathic features FILE --out OUT.csv`` on it in a
 child process and prints the child's peak resident memory.
+
+``--quick``: both parts, small (a 0.5-minute recording timed once, a 1 MB CSV): a smoke test
+whose figures mean little.
 """
 
 from __future__ import annotations
@@ -26,6 +31,10 @@ from reaction.features import StreamingExtractor, extract
 from reaction.openface import write_openface
 from reaction.simulator import SimulatedParticipant
 from reaction.timeline import Step, Timeline
+
+# the machine line every table carries (bench/ is scripts, not a package)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import machine_line
 
 FILLER_COLUMNS = 650  # landmarks, gaze, shape parameters: read past, never parsed
 
@@ -52,6 +61,7 @@ def speed(minutes: float, repeats: int) -> None:
             fn()
             times.append(time.perf_counter() - t)
         rows.append((name, float(np.median(times))))
+    print(machine_line())
     print(f"{len(frames):,} frames = {seconds / 60:.1f} min at 30 fps; median of {repeats}")
     print(f"{'path':<28} {'seconds':>9} {'x real time':>12} {'us/frame':>9}")
     for name, t in rows:
@@ -106,12 +116,20 @@ def peak_rss(megabytes: float, filler_columns: int) -> None:
         cmd = [sys.executable, "-m", "app.cli", "features", str(csv), "--out", f"{tmp}/out.csv"]
         t = time.perf_counter()
         child = subprocess.Popen(cmd, stdout=subprocess.DEVNULL)
-        _, status, usage = os.wait4(child.pid, 0)
+        try:
+            _, status, usage = os.wait4(child.pid, 0)  # wait4: the child's own peak RSS
+            child.returncode = os.waitstatus_to_exitcode(status)  # reaped here, not by Popen
+        finally:
+            if child.returncode is None:  # interrupted: never leave it running
+                child.kill()
+                child.wait()
         seconds = time.perf_counter() - t
         rss = usage.ru_maxrss / 1024  # kB on Linux
+        print(machine_line())
+        print(f"{'CSV MB':>7} {'frames':>9} {'peak RSS MB':>12} {'x the file':>11} {'s':>6} exit")
         print(
-            f"{size:.0f} MB CSV, {n:,} frames: peak RSS {rss:.0f} MB ({rss / size:.1f}x the"
-            f" file), {seconds:.1f} s, exit {os.waitstatus_to_exitcode(status)}"
+            f"{size:>7.0f} {n:>9,} {rss:>12.0f} {rss / size:>11.1f} {seconds:>6.1f}"
+            f" {child.returncode}"
         )
 
 
@@ -128,8 +146,13 @@ def main() -> None:
         default=FILLER_COLUMNS,
         help=f"with --csv-mb: unparsed columns per row (default {FILLER_COLUMNS}, as OpenFace)",
     )
+    parser.add_argument("--quick", action="store_true", help="both parts, small: a smoke test")
     args = parser.parse_args()
-    if args.csv_mb is not None:
+    if args.quick:
+        speed(0.5, 1)
+        print()
+        peak_rss(1.0, args.filler_columns)
+    elif args.csv_mb is not None:
         peak_rss(args.csv_mb, args.filler_columns)
     else:
         speed(args.minutes, args.repeats)

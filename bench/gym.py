@@ -1,6 +1,6 @@
 """Steps per second through the Gymnasium wrapper against the raw environment.
 
-Run: python bench/gym.py [--steps N] [--repeats R] [--seed S]   (needs the [gym] extra)
+Run: python bench/gym.py [--steps N] [--repeats R] [--seed S] [--quick]   (needs the [gym] extra)
 
 Each row plays N steps of random actions (the same actions for every row) on the 8x8 study
 level, starting a new 200-step episode whenever one is truncated, R times; it prints the median
@@ -11,13 +11,17 @@ and the range of steps per second, and the overhead ratio raw / wrapper of the m
 - gymnasium.make: the same behind the wrappers ``make`` adds (order enforcing, env checker);
 - SyncVectorEnv x8: eight copies, counted in environment steps (8 per vector step);
 - rgb_array: one rendered 80 px frame per step (``render()`` after each step).
+
+``--quick``: 400 steps, one run: a smoke test whose rates mean little.
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import gymnasium
 import numpy as np
@@ -26,6 +30,10 @@ from tqdm import tqdm
 
 from robotaxi.env import RobotaxiEnv
 from robotaxi.gym import ENV_ID, RobotaxiGymEnv
+
+# the machine line every table carries (bench/ is scripts, not a package)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import machine_line
 
 
 def raw_run(actions: np.ndarray) -> int:
@@ -71,7 +79,10 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=20_000, help="steps per timed run")
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per row")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random actions")
+    parser.add_argument("--quick", action="store_true", help="400 steps, one run: a smoke test")
     args = parser.parse_args()
+    if args.quick:
+        args.steps, args.repeats = 400, 1
     if args.steps < 8 or args.repeats < 1:
         parser.error("--steps must be >= 8 and --repeats >= 1")
 
@@ -95,6 +106,7 @@ def main() -> None:
         for name, run in rows.items():  # interleaved, so a slow moment hits every row alike
             results[name].append(run())
 
+    print(machine_line())
     print(f"{'8x8-blank, random actions':<38} {'median steps/s':>15} {'min':>10} {'max':>10}")
     for name, rates in results.items():
         print(f"{name:<38} {np.median(rates):>15,.0f} {min(rates):>10,.0f} {max(rates):>10,.0f}")

@@ -1,4 +1,4 @@
-"""Does the mapping earn its place? Run: python bench/mapping_table.py --work DIR
+"""Does the mapping earn its place? Run: python bench/mapping_table.py --work DIR [--quick]
 
 For each population (``default`` and ``second``, see docs/dataset.md) a 17 x 3 dataset is
 simulated (``--seed``), its split drawn once, and the mapping trained with ``--runs`` seeds on
@@ -20,7 +20,8 @@ logistic (> 0), 3-class balanced accuracy, cross-entropy and top-label ECE per e
 (``--recipe NAME``, see RECIPES) changes the training settings; the recipe to ship is chosen on
 the early-stopping cross-entropy, which the table prints too, never on the holdout columns.
 ``--markdown`` prints the tables for docs/mapping.md. Trained models are kept in --work (a
-second run with the same settings reuses them).
+second run with the same settings reuses them). ``--quick``: 2 x 3 datasets, 2 runs of 2 short
+epochs, in a temporary folder unless --work is given: a smoke test whose figures mean little.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import tempfile
 from dataclasses import replace
 from pathlib import Path
 
@@ -56,6 +58,10 @@ from reaction.training import (
     train_runs,
 )
 
+# the machine line every table carries (bench/ is scripts, not a package)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import machine_line
+
 RECIPES: dict[str, dict] = {
     # the thesis's configuration as `empathic train` runs it (the shipped default's recipe)
     "thesis": {},
@@ -73,22 +79,32 @@ def load(root: Path):
     return dataset, load_episodes(dataset, FeatureConfig())
 
 
-def ensure_dataset(work: Path, population: str, seed: int) -> Path:
-    root = work / f"data_{population}_{seed}"
+# --quick: the smallest data the split takes, and training cut short (names kept apart in --work)
+QUICK_SIMULATION = {"participants": 2, "episodes": 3, "pool": 3}
+QUICK_TRAIN = {"max_epochs": 2, "epoch_windows": 300}
+
+
+def ensure_dataset(work: Path, population: str, seed: int, quick: bool = False) -> Path:
+    root = work / f"data_{population}_{seed}{'_quick' if quick else ''}"
     if not (root / "dataset.json").exists():
         model, info = load_population(population)
-        simulate_dataset(root, SimulationConfig(seed=seed), model, progress=True, population=info)
+        config = SimulationConfig(seed=seed, **(QUICK_SIMULATION if quick else {}))
+        simulate_dataset(root, config, model, progress=True, population=info)
     return root
 
 
-def train(work: Path, name: str, data, holdout, runs: int, recipe: str) -> MappingModel:
-    path = work / f"{name}_{recipe}_x{runs}.pt"
+def train(
+    work: Path, name: str, data, holdout, runs: int, recipe: str, quick: bool = False
+) -> MappingModel:
+    path = work / f"{name}_{recipe}_x{runs}{'_quick' if quick else ''}.pt"
     if path.exists():
         return MappingModel.load(path)
     features = FeatureConfig()
     settings = RECIPES[recipe]
     mapping = mapping_for(features, data, **settings.get("mapping", {}))
     config = replace(TrainConfig(device="cpu"), **settings.get("train", {}))
+    if quick:
+        config = replace(config, **QUICK_TRAIN)
     result = train_runs(
         data, features, mapping, config, holdout, runs=runs, ensemble=True,
         calibrate_temperature=True,
@@ -158,7 +174,8 @@ def print_table(title: str, out: dict, markdown: bool) -> None:
     rows = []
     for prefix in ORDER:
         rows += [k for k in out if k.startswith(prefix)]
-    print(f"\n{title}")
+    print(f"\n{machine_line()}")
+    print(title)
     head = ("reader", "mean tau", "p (> 0)", "p (> logistic)", "bal. acc.", "CE", "ECE")
     if markdown:
         print("| " + " | ".join(head) + " |")
@@ -191,22 +208,37 @@ def print_table(title: str, out: dict, markdown: bool) -> None:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--work", type=Path, required=True, help="datasets and models go here")
+    parser.add_argument("--work", type=Path, help="datasets and models go here (required)")
     parser.add_argument("--seed", type=int, default=2026, help="dataset seed (default 2026)")
     parser.add_argument("--runs", type=int, default=4, help="training seeds (default 4)")
     parser.add_argument("--recipe", choices=sorted(RECIPES), default="thesis")
     parser.add_argument("--populations", default="default,second")
     parser.add_argument("--markdown", action="store_true")
+    parser.add_argument("--quick", action="store_true", help="tiny and short: a smoke test")
     args = parser.parse_args()
+    if args.quick:
+        args.runs = 2
+        if args.work is None:
+            with tempfile.TemporaryDirectory(prefix="bench-mapping-") as tmp:
+                args.work = Path(tmp)
+                return run(args)
+    if args.work is None:
+        parser.error("--work DIR is required (without --quick)")
+    return run(args)
+
+
+def run(args: argparse.Namespace) -> int:
     args.work.mkdir(parents=True, exist_ok=True)
     pops = args.populations.split(",")
     loaded, models = {}, {}
     for pop in pops:
-        root = ensure_dataset(args.work, pop, args.seed)
+        root = ensure_dataset(args.work, pop, args.seed, args.quick)
         dataset, data = load(root)
         split = split_for_dataset(dataset, episodes_by_participant(data), 0)
         loaded[pop] = (dataset, data, split.holdout_for(episodes_by_participant(data)))
-        models[pop] = train(args.work, pop, data, loaded[pop][2], args.runs, args.recipe)
+        models[pop] = train(
+            args.work, pop, data, loaded[pop][2], args.runs, args.recipe, args.quick
+        )
         runs = models[pop].metadata["runs"]
         print(
             f"{pop}: early-stopping CE per run {runs['best_test_ce_mean']:.4f}"
@@ -229,7 +261,8 @@ def main() -> int:
         k: {n: {m: v for m, v in r.items() if m not in ("taus", "curves")} for n, r in t.items()}
         for k, t in results.items()
     }
-    (args.work / f"table_{args.recipe}.json").write_text(json.dumps(slim, indent=2, default=str))
+    name = f"table_{args.recipe}{'_quick' if args.quick else ''}.json"
+    (args.work / name).write_text(json.dumps(slim, indent=2, default=str))
     return 0
 
 

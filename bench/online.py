@@ -1,10 +1,13 @@
-"""Live-session speed. Run: python bench/online.py [--steps N] [--time-scale X] [--episodes N]
+"""Live-session speed.
+
+Run: python bench/online.py [--steps N] [--time-scale X] [--episodes N] [--quick]
 
 Prints one table:
 
 - event -> belief-update latency once the event's window has closed (from the arrival of the
   last frame the event needs to the belief update; target p99 < 50 ms): from a real
-  ``empathic online`` session (the ``latency_ms`` of its predictions.jsonl) and in-process;
+  ``empathic online`` session (the ``wall_latency_ms`` of its predictions.jsonl) and
+  in-process;
 - per-step decision latency (a ``Step`` in, the ``Action`` out; target p99 < 20 ms): the agent
   node's own figure from the session's events.log, and in-process;
 - frames per second the agent's learner ingests (in-process: simulated episodes pushed through
@@ -14,7 +17,8 @@ Prints one table:
 
 The in-process part needs no bus: a :class:`app.live.game_loop.GameLoop` plays the episodes
 on a virtual clock, a :class:`reaction.simulator.LiveParticipant` reacts on the same clock
-(offset 0), and only the learner's calls are timed.
+(offset 0), and only the learner's calls are timed. ``--quick``: 20 steps, one in-process
+episode: a smoke test whose figures mean little.
 """
 
 from __future__ import annotations
@@ -34,6 +38,10 @@ from pathlib import Path
 import numpy as np
 
 from app.live.supervisor import descendants
+
+# the machine line every table carries (bench/ is scripts, not a package)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import machine_line
 
 ROOT = Path(__file__).resolve().parents[1]
 NODE_NAMES = ("game", "reaction", "agent")
@@ -74,23 +82,23 @@ def in_process(episodes: int, steps: int, seed: int) -> dict:
             loop.offer(action, arrived=loop.due(loop.k))
             out = loop.advance(loop.next_due)
             msg = out.step
-            if msg.reward:
-                face.event(msg.game_t, msg.reward)
+            reward = loop.screen().reward  # the participant sees it; the learner never does
+            if reward:
+                face.event(msg.game_t, reward, msg.step)
             stream = face.frames_until(msg.game_t)
             frames = list(stream.frames()) if stream is not None else []
             all_frames += frames
             t0 = time.perf_counter()
             for i in range(0, len(frames), 3):  # the reaction node's ~0.1 s messages
                 learner.on_frames(frames[i : i + 3])
-            if out.event is not None:
-                learner.on_event(out.event)
+            learner.on_step(msg)
             ingest_s += time.perf_counter() - t0
             ingest_frames += len(frames)
-        event, _ = loop.finish(loop.next_due)
-        tail = face.frames_until(loop.next_due + 4.0)
+        due = loop.next_due
+        _, end = loop.finish(due)
+        tail = face.frames_until(due + 4.0)
         t0 = time.perf_counter()
-        if event is not None:
-            learner.on_event(event)
+        learner.on_end(end)
         if tail is not None:
             learner.on_frames(list(tail.frames()))
             ingest_frames += len(tail)
@@ -193,7 +201,7 @@ def session(steps: int, time_scale: float, seed: int, source: str, timeout: floa
     if code != 0:
         raise RuntimeError(f"empathic online exited {code}: {text[-2000:]}")
     preds = [json.loads(ln) for ln in (out / "predictions.jsonl").read_text().splitlines() if ln]
-    usable = [p["latency_ms"] for p in preds if p.get("probs") is not None]
+    usable = [p["wall_latency_ms"] for p in preds if p.get("probs") is not None]
     events_log = (out / "events.log").read_text(errors="replace")
     m = re.search(r"decision p99 ([\d.]+) ms", events_log)
     summary = re.search(r"\[agent\] (agent: .*event->belief.*)$", events_log, re.M)
@@ -220,7 +228,10 @@ def main() -> int:
     parser.add_argument("--source", default="sim", help="the session's --source (sim)")
     parser.add_argument("--no-session", action="store_true", help="in-process figures only")
     parser.add_argument("--timeout", type=float, default=300.0, help="session limit, real s")
+    parser.add_argument("--quick", action="store_true", help="20 steps, 1 episode: a smoke test")
     args = parser.parse_args()
+    if args.quick:
+        args.steps, args.episodes = 20, 1
 
     rows = []
     ses = None
@@ -256,6 +267,7 @@ def main() -> int:
             rows.append((f"peak memory (VmHWM): {name}", f"{kib / 1024:.0f} MiB", "", ""))
 
     w = max(len(r[0]) for r in rows)
+    print(machine_line())
     print(f"{'measure':<{w}}  {'median':>10}  {'p99':>10}  target")
     for name, med, p99, target in rows:
         print(f"{name:<{w}}  {med:>10}  {p99:>10}  {target}")

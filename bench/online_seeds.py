@@ -1,4 +1,4 @@
-"""Live sessions over seeds. Run: python bench/online_seeds.py [--seeds 10] [--steps 200]
+"""Live sessions over seeds. Run: python bench/online_seeds.py [--seeds 10] [--steps 200] [--quick]
 
 Runs ``empathic online --headless --time-scale X --source S --seed N --steps 200`` for each seed
 and each source (``sim``: the simulated participant; ``flat``: one whose reactions carry no
@@ -8,6 +8,7 @@ its deadline); then per source how many sessions ended with a positive return an
 The thesis (5.2): 9 of 10 online sessions with real participants ended with a positive return.
 ``--markdown`` prints the summary as the README's table. Everything is read back from each
 session folder's ``steps.csv`` (its last row: ``earnings``, ``tau``; ``fallback`` summed).
+``--quick``: one seed of 20 steps per source, a smoke test whose figures mean little.
 """
 
 from __future__ import annotations
@@ -20,8 +21,10 @@ import tempfile
 import time
 from pathlib import Path
 
-# the sibling benchmark's process handling (bench/ is scripts, not a package)
+# the sibling benchmark's process handling and the machine line every table carries (bench/
+# is scripts, not a package)
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import machine_line
 from online import run_online
 
 
@@ -57,12 +60,16 @@ def main() -> int:
     parser.add_argument("--out", type=Path, default=None, help="keep the session folders here")
     parser.add_argument("--timeout", type=float, default=300.0, help="per session, real s")
     parser.add_argument("--markdown", action="store_true", help="also print the README table")
+    parser.add_argument("--quick", action="store_true", help="1 seed, 20 steps: a smoke test")
     args = parser.parse_args()
+    if args.quick:
+        args.seeds, args.steps = 1, 20
 
     root = args.out or Path(tempfile.mkdtemp(prefix="bench-seeds-"))
     sources = [s for s in args.sources.split(",") if s]
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     results: dict[str, list[dict]] = {s: [] for s in sources}
+    print(machine_line())
     print(f"{'source':<7} {'seed':>4} {'return':>7} {'tau':>6} {'events':>6} {'fallbacks':>9}"
           f" {'wall s':>6}")  # fmt: skip
     for source in sources:
@@ -99,7 +106,8 @@ def main() -> int:
               f" {tau1}/{len(ok)}, mean return {mean_ret:+.1f}, {fallbacks} fallbacks in all"
               + (f", {failed} sessions FAILED" if failed else ""))  # fmt: skip
     if args.markdown:
-        print(f"\n{args.seeds} seeds x {args.steps} steps, `--time-scale {args.time_scale:g}`:\n")
+        print(f"\n{machine_line()}")
+        print(f"{args.seeds} seeds x {args.steps} steps, `--time-scale {args.time_scale:g}`:\n")
         print("| `--source` | positive return | MAP ranking tau = 1 | mean return | fallbacks |")
         print("|---|---|---|---|---|")
         for source, n, positive, tau1, mean_ret, fallbacks, _ in summary:

@@ -1,15 +1,18 @@
-"""Planner and environment speed. Run: python bench/planner.py [--calls N]
+"""Planner and environment speed. Run: python bench/planner.py [--calls N] [--quick]
 
 Prints median and p99 time to plan one step on a fresh map (objects placed anew for every
 call) for one reward ranking and for all six at once, on the 8x8 study level and a 20x20
 level; a pure-Python Gauss-Seidel value iteration (the original planner's method, 0.05
-tolerance) as the baseline; and environment steps per second.
+tolerance) as the baseline; and environment steps per second. ``--quick``: 30 calls per row
+and 2,000 environment steps, a smoke test whose timings mean little.
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -19,6 +22,10 @@ from robotaxi.env import RobotaxiEnv
 from robotaxi.level import Heading, load_level
 from robotaxi.planner import dynamics, solve
 from robotaxi.rules import ACTIONS, move
+
+# the machine line every table carries (bench/ is scripts, not a package)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import machine_line
 
 
 def fresh_maps(level, n, seed=0):
@@ -60,7 +67,10 @@ def gauss_seidel_python(level, objects, rewards, gamma=0.95, tol=0.05):
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--calls", type=int, default=500, help="timed calls per row")
+    parser.add_argument("--quick", action="store_true", help="30 calls per row, fewer env steps")
     args = parser.parse_args()
+    if args.quick:
+        args.calls = 30
 
     true = ranking_rewards(TRUE_RANKING)
     six = reward_tables()  # the six in belief.HYPOTHESES order
@@ -87,6 +97,7 @@ def main() -> None:
     baseline = timed(lambda m: gauss_seidel_python(level, m, true), maps)
     rows.append(("8x8-blank, 1 ranking, pure-Python Gauss-Seidel (baseline)", baseline))
 
+    print(machine_line())
     print(f"{'planning one step on a fresh map':<62} {'median ms':>10} {'p99 ms':>8} {'calls':>6}")
     for label, ms in rows:
         print(f"{label:<62} {np.median(ms):>10.3f} {np.percentile(ms, 99):>8.3f} {len(ms):>6}")
@@ -98,7 +109,7 @@ def main() -> None:
     env = RobotaxiEnv(level)
     env.reset(seed=0)
     rng = np.random.default_rng(0)
-    actions = rng.integers(3, size=20_000)
+    actions = rng.integers(3, size=2_000 if args.quick else 20_000)
     t = time.perf_counter()
     steps = 0
     for a in actions:

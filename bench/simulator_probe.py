@@ -1,16 +1,21 @@
-"""How informative is the simulated participant? Run: python bench/simulator_probe.py [--seed S]
+"""How informative is the simulated participant?
+
+Run: python bench/simulator_probe.py [--seed S] [--participants N] [--quick]
 
 Simulates a 17 x 3 stage-1 dataset, extracts the event windows and cross-validates a linear
 probe (multinomial logistic regression on the flattened windows, participants held out in 5
 groups). Prints the probe's recall per reward class, the same for the ideal observer (which
 sees every latent reaction exactly: an upper bound) and chance, and the Kendall tau of the
-MAP ranking when one episode's probe predictions update a uniform belief.
+MAP ranking when one episode's probe predictions update a uniform belief. ``--quick``: 5
+participants x 1 episode and a small ideal observer: a smoke test whose figures mean little.
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -22,6 +27,10 @@ from reaction.dataset import Dataset
 from reaction.features import FeatureConfig, extract
 from reaction.simulator import ideal_observer
 from reaction.timeline import REWARD_CLASSES
+
+# the machine line every table carries (bench/ is scripts, not a package)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import machine_line
 
 OBJECT_OF_CLASS = {0: "parked_car", 1: "road_block", 2: "passenger"}  # under the true ranking
 
@@ -53,11 +62,19 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seed", type=int, default=20261213)
     parser.add_argument("--participants", type=int, default=17)
+    parser.add_argument("--quick", action="store_true", help="5 participants x 1 episode")
     args = parser.parse_args()
+    episodes, ideal_size = 3, {"participants": 200, "events_per_class": 50}
+    if args.quick:
+        args.participants, episodes = 5, 1
+        ideal_size = {"participants": 20, "events_per_class": 10}
 
     config = FeatureConfig()
     with tempfile.TemporaryDirectory() as tmp:
-        simulate_dataset(tmp, SimulationConfig(participants=args.participants, seed=args.seed))
+        simulation = SimulationConfig(
+            participants=args.participants, episodes=episodes, seed=args.seed
+        )
+        simulate_dataset(tmp, simulation)
         ds = Dataset.open(tmp)
         per_episode, owner = [], []
         for k, p in enumerate(ds.participants):
@@ -81,10 +98,12 @@ def main() -> None:
         proba[test] = probe_predict(x[~test], y[~test], x[test])
     pred = proba.argmax(1)
     recall = [float((pred[y == c] == c).mean()) for c in range(3)]
-    ideal = ideal_observer(participants=200, events_per_class=50, seed=args.seed)
+    ideal = ideal_observer(**ideal_size, seed=args.seed)
 
+    print(machine_line())
     print(
-        f"simulated dataset: {args.participants} participants x 3 episodes (seed {args.seed}),"
+        f"simulated dataset: {args.participants} participants x {episodes} episodes"
+        f" (seed {args.seed}),"
         f" {len(y)} event windows (one per event, k={config.k}, l={config.l})"
     )
     print(f"{'per-event accuracy':<34} {'-5':>7} {'-1':>7} {'+6':>7} {'balanced':>9}")

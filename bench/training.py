@@ -1,4 +1,6 @@
-"""Training and inference cost of the reaction mapping. Run: python bench/training.py
+"""Training and inference cost of the reaction mapping.
+
+Run: python bench/training.py [--dataset DIR] [--folds N] [--runs N] [--quick]
 
 Simulates a 17 x 3 stage-1 dataset (or reads --dataset DIR), then times:
 - the full per-participant model selection for one hyper-parameter set (17 folds, the thesis's
@@ -8,11 +10,14 @@ Simulates a 17 x 3 stage-1 dataset (or reads --dataset DIR), then times:
   temperature fitted; --runs, default 4), with the runs' early-stopping losses;
 - inference for one window (the live path) and for batches, median and p99.
 All on the CPU (torch threads as the training config sets them: 1). Prints a table.
+``--quick``: a 4 x 3 dataset, one fold, 2 runs of 2 short epochs, few inference calls: a smoke
+test whose timings mean little.
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -35,6 +40,10 @@ from reaction.training import (
     train_runs,
 )
 
+# the machine line every table carries (bench/ is scripts, not a package)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import machine_line
+
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -42,18 +51,24 @@ def main() -> None:
     parser.add_argument("--folds", type=int, default=None, help="default: all participants")
     parser.add_argument("--seed", type=int, default=3)
     parser.add_argument("--runs", type=int, default=4, help="runs of the ensemble row (4)")
+    parser.add_argument("--quick", action="store_true", help="tiny and short: a smoke test")
     args = parser.parse_args()
+    simulation, config = SimulationConfig(seed=args.seed), TrainConfig(device="cpu")
+    calls = {1: 1000, 64: 200}  # timed inference calls per batch size
+    if args.quick:
+        simulation = SimulationConfig(participants=4, episodes=3, pool=3, seed=args.seed)
+        config = TrainConfig(device="cpu", max_epochs=2, epoch_windows=300)
+        args.folds, args.runs, calls = 1, 2, {1: 50, 64: 10}
 
     with tempfile.TemporaryDirectory() as tmp:
         root = args.dataset
         if root is None:
             root = Path(tmp) / "ds"
-            simulate_dataset(root, SimulationConfig(seed=args.seed))
+            simulate_dataset(root, simulation)
         features = FeatureConfig()
         t = time.perf_counter()
         data = load_episodes(Dataset.open(root), features)
         load_s = time.perf_counter() - t
-    config = TrainConfig(device="cpu")
     mapping = mapping_for(features, data)
     holdout = holdout_split(episodes_by_participant(data), 0)
     folds = participant_folds(episodes_by_participant(data), holdout, 0)[: args.folds]
@@ -85,18 +100,19 @@ def main() -> None:
         fau = rng.integers(0, 2, (batch, features.window, 35)).astype(np.float32)
         head = rng.normal(0, 0.1, (batch, features.window, 54)).astype(np.float32)
         torch.set_num_threads(1)
-        for _ in range(50):
+        for _ in range(min(50, calls[batch])):
             model.predict(fau, head, features)
         times = []
-        for _ in range(1000 if batch == 1 else 200):
+        for _ in range(calls[batch]):
             s = time.perf_counter()
             model.predict(fau, head, features)
             times.append(time.perf_counter() - s)
         latency[batch] = np.array(times) * 1e3
 
     n = len(folds)
+    print(f"\n{machine_line()}")
     print(
-        f"\n{len(data)} episodes ({load_s:.1f} s to extract features);"
+        f"{len(data)} episodes ({load_s:.1f} s to extract features);"
         f" {torch.get_num_threads()} torch thread(s), CPU"
     )
     print(f"{'what':<46} {'median':>10} {'max | total':>12}")
