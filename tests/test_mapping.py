@@ -4,14 +4,20 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import stat
+import subprocess
+import sys
+import time
 import zipfile
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from app.cmd_train import build_default
+from app.cmd_train import PINNED_ENV, pinned_environment
+from app.live.supervisor import pid_alive
 from reaction.features import FeatureConfig
 from reaction.mapping import (
     FeatureMismatchError,
@@ -287,11 +293,89 @@ def test_the_shipped_default_mapping_says_it_learned_from_simulated_participants
     assert code == 0 and str(default_model_path()) in out and "SIMULATED" in out
 
 
-def test_build_default_reproduces_the_shipped_default(tmp_path):
-    # the shipped file must be what the one documented command makes (a few minutes: it
-    # simulates 17 x 3 episodes and trains 4 seeds of the shipped recipe on one CPU thread)
-    fresh = build_default(tmp_path / "default.pt", progress=False)
-    shipped = load_model()
+# Machines with fewer instruction sets, simulated by capping what the process running
+# 'empathic model build-default' may use (torch reads ATEN_CPU_CAPABILITY when it is imported,
+# so each build is a process of its own): the build must give the same file under every one.
+MACHINES = {
+    "default": {
+        "ATEN_CPU_CAPABILITY": "default",
+        "MKL_ENABLE_INSTRUCTIONS": "SSE4_2",
+        "ONEDNN_MAX_CPU_ISA": "SSE41",
+    },
+    "avx2": {
+        "ATEN_CPU_CAPABILITY": "avx2",
+        "MKL_ENABLE_INSTRUCTIONS": "AVX2",
+        "ONEDNN_MAX_CPU_ISA": "AVX2",
+    },
+    "avx512": {
+        "ATEN_CPU_CAPABILITY": "avx512",
+        "MKL_ENABLE_INSTRUCTIONS": "AVX512",
+        "ONEDNN_MAX_CPU_ISA": "AVX512_CORE",
+    },
+}
+
+
+def machines_here() -> list[str]:
+    """The MACHINES this CPU can stand in for: torch's capability here and those below it."""
+    best, names = torch.backends.cpu.get_cpu_capability().lower(), list(MACHINES)
+    return names[: names.index(best) + 1] if best in names else ["default"]
+
+
+def start_build(out, tmp, env=None):
+    """'empathic model build-default --out OUT' as a user runs it, in a process of its own
+    (stdout and stderr in files beside OUT; TMPDIR is ``tmp``)."""
+    tmp.mkdir(parents=True, exist_ok=True)
+    with open(f"{out}.stdout", "wb") as stdout, open(f"{out}.stderr", "wb") as stderr:
+        return subprocess.Popen(
+            [sys.executable, "-m", "app.cli", "model", "build-default", "--out", str(out)],
+            stdin=subprocess.DEVNULL,
+            stdout=stdout,
+            stderr=stderr,
+            env={**os.environ, **(env or {}), "TMPDIR": str(tmp)},
+        )
+
+
+def output(out, stream: str) -> str:
+    return Path(f"{out}.{stream}").read_text(errors="replace")
+
+
+def stop(processes) -> None:
+    """Interrupt what is still running, as a Ctrl-C would; SIGKILL what ignores it."""
+    for p in processes:
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+    for p in processes:
+        try:
+            p.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def children_of(pid: int) -> list[int]:
+    found = []
+    for path in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            ppid = int(path.read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+        if ppid == pid:
+            found.append(int(path.parent.name))
+    return found
+
+
+def started_build(process, tmp) -> int:
+    """The build process that ``process`` started, once it simulates its dataset."""
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and process.poll() is None:
+        children = children_of(process.pid)
+        if children and list(tmp.glob("empathic-build-*/*/simulated")):
+            return children[0]
+        time.sleep(0.2)
+    raise AssertionError(f"no build process started (exit {process.poll()})")
+
+
+def assert_same_build(fresh, shipped) -> None:
     assert len(shipped.members) == len(fresh.members) == 4
     assert fresh.temperature == shipped.temperature == 1.0
     assert fresh.config.dropout == shipped.config.dropout == 0.3
@@ -313,6 +397,87 @@ def test_build_default_reproduces_the_shipped_default(tmp_path):
     for mine, theirs in zip(fresh.members, shipped.members, strict=True):
         a, b = mine.state_dict(), theirs.state_dict()
         assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.mark.timeout(900)
+def test_build_default_reproduces_the_shipped_default_on_every_capability(tmp_path):
+    # the shipped file must be what the one documented command makes, whatever the machine:
+    # one full build per capability this CPU has (each simulates 17 x 3 episodes and trains
+    # 4 seeds: 1.5 minutes alone; run at once, about 2.5 minutes on two cores)
+    names = machines_here()
+    builds = {name: (tmp_path / name / "default.pt", tmp_path / name / "tmp") for name in names}
+    processes = {}
+    try:
+        for name, (out, tmp) in builds.items():
+            processes[name] = start_build(out, tmp, MACHINES[name])
+        codes = {name: p.wait() for name, p in processes.items()}
+    finally:
+        stop(processes.values())
+    shipped = load_model()
+    for name, (out, tmp) in builds.items():
+        err = output(out, "stderr")
+        assert codes[name] == 0, f"{name}: {err[-2000:]}"
+        assert "training" in err and f"wrote {out}" in output(out, "stdout")  # progress shown
+        assert_same_build(load_model(out), shipped)
+        assert list(tmp.iterdir()) == []  # its simulated dataset is gone
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="finds processes in /proc")
+def test_an_interrupted_build_stops_and_reaps_its_build_process(tmp_path):
+    out, tmp = tmp_path / "default.pt", tmp_path / "tmp"
+    process = start_build(out, tmp)
+    try:
+        child = started_build(process, tmp)
+        process.send_signal(signal.SIGINT)  # Ctrl-C reaches the command, not its child
+        code = process.wait(timeout=60)
+    finally:
+        stop([process])
+    err = output(out, "stderr")
+    assert code == 130 and err.count("empathic: interrupted") == 1, err[-2000:]
+    assert "Traceback" not in err
+    assert not pid_alive(child) and not out.exists() and list(tmp.iterdir()) == []
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="finds processes in /proc")
+def test_a_build_process_that_dies_is_a_clear_error(tmp_path):
+    out, tmp = tmp_path / "default.pt", tmp_path / "tmp"
+    process = start_build(out, tmp)
+    try:
+        child = started_build(process, tmp)
+        os.kill(child, signal.SIGKILL)
+        code = process.wait(timeout=60)
+    finally:
+        stop([process])
+    err = output(out, "stderr")
+    assert code == 2 and "Traceback" not in err, err[-2000:]
+    assert f"error: model build-default: the build process (pid {child}) was killed by" in err
+    # what it could not clean up itself, the command did
+    assert not out.exists() and list(tmp.iterdir()) == []
+
+
+def test_the_build_environment_pins_the_kernels_whatever_the_callers():
+    caller = {
+        "HOME": "/home/someone",
+        "ATEN_CPU_CAPABILITY": "avx512",
+        "MKL_CBWR": "AVX512",
+        "MKL_ENABLE_INSTRUCTIONS": "AVX512",
+        "ONEDNN_MAX_CPU_ISA": "AVX512_CORE",
+        "NPY_ENABLE_CPU_FEATURES": "AVX512F",
+        "OMP_NUM_THREADS": "16",
+    }
+    env = pinned_environment(caller)
+    assert env["HOME"] == "/home/someone"
+    assert {k: env[k] for k in PINNED_ENV} == PINNED_ENV  # ATEN_CPU_CAPABILITY=default, ...
+    dropped = {"MKL_ENABLE_INSTRUCTIONS", "ONEDNN_MAX_CPU_ISA", "NPY_ENABLE_CPU_FEATURES"}
+    assert not dropped & set(env)
+    assert pinned_environment({}) == pinned_environment({"ONEDNN_MAX_CPU_ISA": "AVX2"})
+
+
+def test_a_build_outside_its_pinned_process_is_refused(tmp_path, cli):
+    out = tmp_path / "default.pt"
+    code, _, err = cli("model", "build-default", "--out", out, "--pinned-child")
+    assert code == 2 and "error: model build-default: the build process is not pinned" in err
+    assert not out.exists()
 
 
 def test_build_default_checks_its_outputs_before_the_work(tmp_path, cli):
