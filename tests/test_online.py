@@ -14,6 +14,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
 
@@ -23,7 +24,7 @@ import pytest
 from app.live.protocol import BeliefState, Screen, Step
 from app.live.recorder import STEPS_COLUMNS, StepTable, true_hypothesis
 from app.live.supervisor import NodeFailed, NodeSpec, Supervisor, pid_alive
-from belief import HYPOTHESES, TRUE_HYPOTHESIS
+from belief import HYPOTHESES, TRUE_HYPOTHESIS, kendall_tau
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
@@ -360,6 +361,21 @@ def _rrd_series(path: Path) -> dict[str, dict[int, object]]:
     return out
 
 
+def _replayed_game(seed: int, actions: list[int]) -> list[tuple[float, str]]:
+    """(reward, object) of each step when robotaxi itself plays ``actions`` from the game's
+    seed: what the game did, found without the session's files."""
+    from robotaxi.env import RobotaxiEnv
+    from robotaxi.episode import episode_seeds
+
+    env = RobotaxiEnv("8x8-blank")
+    env.reset(episode_seeds(seed)[0])
+    out = []
+    for a in actions:
+        r = env.step(a)
+        out.append((float(r.reward), r.picked.key if r.picked is not None else ""))
+    return out
+
+
 def test_a_headless_session_ends_and_its_rrd_equals_its_steps_csv(tmp_path):
     out = tmp_path / "session"
     proc = _start(_online(out, "--source", "sim", "--seed", "3"), tmp_path / "online.log")
@@ -383,27 +399,36 @@ def test_a_headless_session_ends_and_its_rrd_equals_its_steps_csv(tmp_path):
         assert list(rows[0]) == list(STEPS_COLUMNS)
         assert [int(r["step"]) for r in rows] == list(range(61))  # the start and 60 steps
         assert all(r["entropy"] != "" for r in rows), "every step has a belief"
+        # what the game did, replayed by robotaxi from the seed and the actions applied; and
+        # what the agent believed, as its messages said (belief.csv: as received)
+        game = _replayed_game(3, [int(r["action"]) for r in rows[1:]])
+        beliefs = _rows(out / "belief.csv")
+        last_belief = {int(b["step"]): b for b in beliefs}  # the last one of each step
+        assert sorted(last_belief) == list(range(61))
+        earned = np.cumsum([0.0] + [reward for reward, _ in game])
         series = _rrd_series(out / "session.rrd")
-        for entity, column in (
-            ("/metrics/entropy", "entropy"),
-            ("/metrics/return", "earnings"),
-            ("/metrics/tau", "tau"),
-        ):
-            logged = series[entity]
-            assert sorted(logged) == list(range(61)), entity
-            for r in rows:
-                assert logged[int(r["step"])] == [float(r[column])], (entity, r["step"])
+        for entity in ("/metrics/entropy", "/metrics/return", "/metrics/tau"):
+            assert sorted(series[entity]) == list(range(61)), entity
+        truth = HYPOTHESES[0]
         for r in rows:
-            probs = [float(r[f"p{i}"]) for i in range(6)]
-            (bars,) = series["/belief/bars"][int(r["step"])]
+            k = int(r["step"])
+            if k:
+                assert (float(r["reward"]), r["object"]) == game[k - 1], k
+            assert float(r["earnings"]) == earned[k]
+            assert series["/metrics/return"][k] == [earned[k]]
+            b = last_belief[k]
+            probs = [float(b[f"p{i}"]) for i in range(6)]
+            assert [float(r[f"p{i}"]) for i in range(6)] == probs
+            (bars,) = series["/belief/bars"][k]
             assert bars["buffer"] == probs
             for i in range(6):
-                assert series[f"/belief/p/h{i}"][int(r["step"])] == [probs[i]]
-        assert float(rows[-1]["earnings"]) == pytest.approx(sum(float(r["reward"]) for r in rows))
+                assert series[f"/belief/p/h{i}"][k] == [probs[i]]
+            assert series["/metrics/entropy"][k] == [float(b["entropy"])]
+            tau = kendall_tau(HYPOTHESES[int(b["map"])], truth)
+            assert series["/metrics/tau"][k] == [tau] and float(r["tau"]) == tau
         preds = [json.loads(line) for line in (out / "predictions.jsonl").read_text().splitlines()]
         assert preds, "the agent scored events"
-        beliefs = _rows(out / "belief.csv")
-        assert len(beliefs) >= len(rows)
+        assert len(beliefs) == len(rows) + 1  # lockstep: one per decision and the final one
         events = (out / "events.log").read_text()
         for node in ("game", "reaction", "agent"):
             assert f"started {node} pid=" in events
@@ -577,3 +602,224 @@ def test_the_recorder_writes_rows_as_they_come_and_counts_garbage(tmp_path):
     assert rec.decoder.total_dropped() == 40
     assert "drops (recorder):" in (tmp_path / "events.log").read_text()
     assert len(_rows(tmp_path / "belief.csv")) == 3
+
+
+# --- reproducible sessions -----------------------------------------------------------------
+
+
+def _session_record(out: Path) -> dict[str, object]:
+    """What a session says it did, less every figure of the wall clock (the columns and keys
+    whose names hold ``wall``): steps.csv, the belief trace, the predictions."""
+
+    def table(name: str) -> list[list[str]]:
+        with open(out / name, newline="") as f:
+            rows = list(csv.reader(f))
+        keep = [i for i, c in enumerate(rows[0]) if "wall" not in c]
+        return [[r[i] for i in keep] for r in rows]
+
+    preds = [json.loads(line) for line in (out / "predictions.jsonl").read_text().splitlines()]
+    return {
+        "steps.csv": table("steps.csv"),
+        "belief.csv": table("belief.csv"),
+        "predictions": [{k: v for k, v in p.items() if "wall" not in k} for p in preds],
+    }
+
+
+def _burn() -> subprocess.Popen:
+    return subprocess.Popen([PY, "-c", "while True: pass"], start_new_session=True)
+
+
+def test_the_same_seed_gives_the_same_session_at_any_speed_and_under_load(tmp_path):
+    """Lockstep: the game waits for the agent, the agent for the frames, and nothing is drawn
+    by the clock: at the studies' pace, 3x and 100x beside two busy processes, the same seed
+    gives byte for byte the same steps, beliefs and predictions."""
+    runs: dict[str, dict[str, object]] = {}
+    burners: list[subprocess.Popen] = []
+    for name, scale, load in (("x1", 1.0, False), ("x3", 3.0, False), ("x100", 100.0, True)):
+        out = tmp_path / name
+        if load:
+            burners = [_burn(), _burn()]
+        proc = _start(_online(out, "--seed", "5", steps=16, time_scale=scale), tmp_path / "log")
+        try:
+            assert proc.wait(timeout=120) == 0, _read(tmp_path / "log")
+        finally:
+            _stop(proc, out)
+            for b in burners:
+                b.kill()
+                b.wait(timeout=10)
+        runs[name] = _session_record(out)
+        summary = _read(out / "events.log")
+        assert "lockstep, 0 decisions without their sync" in summary
+        assert re.search(r"game: 16 steps \(done\).* 0 fallbacks", summary)
+    first = runs["x1"]
+    assert len(first["steps.csv"]) == 18 and first["predictions"], first  # a header, 17 steps
+    assert any(p["probs"] for p in first["predictions"])
+    for name in ("x3", "x100"):
+        for what in first:
+            assert runs[name][what] == first[what], f"{name}: {what} differs from x1"
+
+
+# --- the truth stays on the participant's side ---------------------------------------------
+
+
+class _AgentWorld:
+    """A stand-in for a session's game and frame source, on its own zenoh listener: it plays
+    a recorded agent's inputs back to a real agent node, in their order, waiting for its
+    answer wherever the recording says the agent answered; before each step it publishes
+    what the participant's screen showed, scrambled - or nothing at all."""
+
+    def __init__(self, session: str, screens) -> None:
+        from app.live.bus import BusConfig, Publishers, free_loopback_port, open_session
+        from app.live.protocol import Decoder, Keys
+
+        self.keys, self.screens = Keys(session), screens
+        self.port = free_loopback_port()
+        self.session = open_session(BusConfig(listen=(f"tcp/127.0.0.1:{self.port}",)))
+        self.pubs = Publishers(self.session)
+        self.decoder = Decoder()
+        self.got: dict[str, list] = {"action": [], "prediction": [], "belief": []}
+        self.cond = threading.Condition()
+        self.subs = [
+            self.session.declare_subscriber(getattr(self.keys, kind), self._collect(kind))
+            for kind in self.got
+        ]
+
+    def _collect(self, kind: str):
+        def callback(sample) -> None:
+            msg = self.decoder.decode(kind, sample.payload.to_bytes())
+            with self.cond:
+                self.got[kind].append(msg)
+                self.cond.notify_all()
+
+        return callback
+
+    def play(self, inputs, timeout: float = 60.0) -> None:
+        from app.live.protocol import encode
+
+        deadline = time.monotonic() + timeout
+        while not list(self.session.liveliness().get(self.keys.alive("agent"), timeout=1.0)):
+            assert time.monotonic() < deadline, "the agent never came up"
+        for kind in ("step", "frames", "offset", "sync", "end", "screen"):
+            pub = self.pubs.publisher(getattr(self.keys, kind))
+            while kind != "screen" and not pub.matching_status.matching:
+                assert time.monotonic() < deadline, f"the agent does not subscribe to {kind}"
+                time.sleep(0.02)
+        for topic, payload, _ in inputs:
+            if topic == "decide":  # the recorded agent answered here: so must this one
+                step = json.loads(payload)["step"]
+                with self.cond:
+                    assert self.cond.wait_for(
+                        lambda s=step: any(a.step == s + 1 for a in self.got["action"]), timeout
+                    ), f"no answer to step {step}"
+                continue
+            if topic == "step":
+                screen = self.screens(json.loads(payload)["step"])
+                if screen is not None:
+                    self.pubs.put(self.keys.screen, encode(screen))
+            self.pubs.put(getattr(self.keys, topic), payload)
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+        self.pubs.close()
+        self.session.close()
+
+
+def test_the_agent_acts_the_same_whatever_the_participants_side_says(tmp_path):
+    """A session's agent inputs are played back to a new agent node (same seed and options),
+    once with the participant's side scrambled (random rewards and scores published before
+    every step) and once without it: both times the agent answers, predicts and believes
+    exactly what the session's agent did. It does not read what it is meant to learn."""
+    from app.live.protocol import Screen
+    from app.study.replay import INPUTS_FILE, read_input_log
+
+    out = tmp_path / "session"
+    proc = _start(
+        _online(out, "--seed", "2", "--store", str(tmp_path / "study.db"), steps=40,
+                time_scale=50.0),
+        tmp_path / "online.log",
+    )  # fmt: skip
+    try:
+        assert proc.wait(timeout=120) == 0, _read(tmp_path / "online.log")
+    finally:
+        _stop(proc, out)
+    inputs = read_input_log(out / INPUTS_FILE)
+    assert {t for t, _, _ in inputs} == {"step", "frames", "offset", "sync", "end", "decide"}
+    rows = _rows(out / "steps.csv")
+    recorded = _session_record(out)
+    assert any(float(r["reward"]) for r in rows), "the session took objects"
+    rng = np.random.default_rng(0)
+
+    def scrambled(k: int) -> Screen:
+        reward = float(rng.choice([-5.0, -1.0, 0.0, 6.0]))
+        return Screen(step=k, game_t=0.75 * k, reward=reward, earnings=float(rng.normal(0, 50)))
+
+    for name, screens in (("scrambled", scrambled), ("deleted", lambda k: None)):
+        session = f"truth-{name}-{os.getpid()}"
+        world = _AgentWorld(session, screens)
+        agent = subprocess.Popen(
+            [PY, "-m", "app.cli", "node", "agent", "--session", session, "--seed", "2",
+             "--time-scale", "50", "--connect", f"tcp/127.0.0.1:{world.port}",
+             "--listen", "tcp/127.0.0.1:0"],
+            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+            start_new_session=True,
+        )  # fmt: skip
+        try:
+            world.play(inputs)
+            _, err = agent.communicate(timeout=60)
+            assert agent.returncode == 0, err
+        finally:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(agent.pid, signal.SIGKILL)
+            agent.wait(timeout=10)
+            world.close()
+        with world.cond:
+            actions = {a.step: a.action for a in world.got["action"]}
+            preds = [p.to_dict() for p in world.got["prediction"]]
+            beliefs = list(world.got["belief"])
+        assert [actions[int(r["step"])] for r in rows[1:]] == [int(r["action"]) for r in rows[1:]]
+        assert [{k: v for k, v in p.items() if "wall" not in k} for p in preds] == recorded[
+            "predictions"
+        ], name
+        columns = recorded["belief.csv"][0]
+        assert [[_cell(getattr(b, c) if c != "tied" else b.tied) for c in columns
+                 if not c.startswith("p")] + [repr(p) for p in b.probs] for b in beliefs
+                ] == recorded["belief.csv"][1:], name  # fmt: skip
+
+
+def _cell(v) -> str:
+    """A belief value as belief.csv writes it."""
+    if isinstance(v, tuple):
+        return " ".join(map(str, v))
+    return repr(v) if isinstance(v, float) else str(v)
+
+
+# --- the loop learns -----------------------------------------------------------------------
+
+
+def _final(out: Path) -> tuple[float, float]:
+    last = _rows(out / "steps.csv")[-1]
+    return float(last["earnings"]), float(last["tau"])
+
+
+def test_the_loop_learns_from_the_simulated_participant_and_not_from_the_control(tmp_path):
+    """Whole lockstep sessions (exact: the same every run, on any machine): a participant
+    whose reactions carry the reward beats the control whose reactions carry none. An agent
+    that ignored the frames could not."""
+    results = {}
+    for source in ("sim", "flat"):
+        for seed in (0, 2, 3):
+            out = tmp_path / f"{source}-{seed}"
+            cmd = _online(out, "--source", source, "--seed", str(seed), steps=200,
+                          time_scale=1000.0)  # fmt: skip
+            proc = _start(cmd, tmp_path / "log")
+            try:
+                assert proc.wait(timeout=120) == 0, _read(tmp_path / "log")
+            finally:
+                _stop(proc, out)
+            results[source, seed] = _final(out)
+    sim = [results["sim", s] for s in (0, 2, 3)]
+    flat = [results["flat", s] for s in (0, 2, 3)]
+    assert all(ret > 100 and tau == 1.0 for ret, tau in sim), sim  # learned the true ranking
+    assert all(ret < 50 and tau < 1.0 for ret, tau in flat), flat  # found nothing to learn
+    assert sum(r for r, _ in sim) > sum(r for r, _ in flat) + 300
