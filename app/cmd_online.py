@@ -139,6 +139,13 @@ def register(commands: argparse._SubParsersAction) -> None:
         "--model", default="default", metavar="default|PATH", help="the reaction mapping"
     )
     online.add_argument(
+        "--population",
+        default=None,
+        metavar="NAME|FILE",
+        help="with --source sim or flat: who the simulated participant is (a packaged"
+        " population - default, second - or a population file; docs/dataset.md)",
+    )
+    online.add_argument(
         "--prior", default="uniform", metavar="uniform|FILE", help="the belief's prior"
     )
     online.add_argument(
@@ -146,6 +153,14 @@ def register(commands: argparse._SubParsersAction) -> None:
         choices=("map", "thompson"),
         default=None,
         help="act on the MAP ranking (default) or on one sampled from the posterior",
+    )
+    online.add_argument(
+        "--likelihood-weight",
+        type=float_in(0.0, 10.0),
+        default=None,
+        metavar="W",
+        help="each event moves the belief by W times its log-likelihood (the agent's default:"
+        " 1; below 1 tempers one person's correlated events)",
     )
     online.add_argument(
         "--level",
@@ -408,6 +423,20 @@ def _lockstep(source: Source, asked: bool | None) -> bool:
     return asked
 
 
+def _check_population(spec: str | None, source: Source) -> Path | None:
+    """``--population``, read as the reaction node will; returns its file, if one."""
+    if spec is None:
+        return None
+    if source.kind not in ("sim", "flat"):
+        raise CommandError(
+            "--population", f"only for a simulated participant, not --source {source}"
+        )
+    from reaction.simulator import load_population
+
+    info = load_population(spec)[1]  # PopulationError / JSONFileError: "<file>: <what>"
+    return None if info["file"] is None else Path(info["file"])
+
+
 def _check_model(spec: str) -> Path | None:
     from reaction.mapping import is_default_name, load_model
 
@@ -439,10 +468,12 @@ PASSED = {  # online option -> (the node flag, how to give it), if the node take
     "step_period": "--step-period",
     "pickup_period": "--pickup-period",
     "lockstep": "--lockstep",
+    "population": "--population",
     "headless": "--headless",
     "model": "--model",
     "prior": "--prior",
     "policy": "--policy",
+    "likelihood_weight": "--likelihood-weight",
     "source": "--source",
 }
 
@@ -491,6 +522,7 @@ def plan_session(args: argparse.Namespace) -> Plan:
     prior_file = _check_prior(args.prior)
     model_file = _check_model(args.model)
     inputs = [_level_file(args.level), source_file, prior_file, model_file]
+    inputs.append(_check_population(args.population, args.source))
     check_output_dir(out, SESSION_FILES, inputs=inputs, force=args.force, what="session folder")
     session = args.session or _session_from_folder(out)
     port = args.port if args.port is not None else _free_port()

@@ -41,6 +41,7 @@ the option or the file.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import queue
 import signal
@@ -258,15 +259,18 @@ def open_source(
     device: int = 0,
     out_dir: str | os.PathLike[str] | None = None,
     camera_offset: float | None = None,
+    population: ReactionModel | None = None,
 ) -> FrameSource:
     """A started source for ``spec`` (close it). ``seed`` seeds the session (the camera
     offset, the reactions, the noise); ``participant_seed`` (default ``seed``) draws the
-    simulated person; ``camera_offset`` sets a simulated camera's lead on the game clock
+    simulated person from ``population`` (default: the default population);
+    ``camera_offset`` sets a simulated camera's lead on the game clock
     (default: drawn from ``seed``); ``device`` and ``out_dir`` are OpenFace's webcam and output
     folder (``camera:N`` names its own device). Raises SourceError (or OpenFaceError for a
     replay file that is not an OpenFace CSV)."""
-    if camera_offset is not None and spec.kind not in ("sim", "flat"):
-        raise SourceError(f"--camera-offset: only for a simulated camera, not --source {spec}")
+    for name, value in (("--camera-offset", camera_offset), ("--population", population)):
+        if value is not None and spec.kind not in ("sim", "flat"):
+            raise SourceError(f"{name}: only for a simulated participant, not --source {spec}")
     if spec.kind in ("sim", "flat"):
         return SimSource(
             seed=seed,
@@ -275,6 +279,7 @@ def open_source(
             time_scale=time_scale,
             informative=spec.kind == "sim",
             offset=camera_offset,
+            population=population,
         )
     if spec.kind == "replay":
         assert spec.path is not None
@@ -313,9 +318,10 @@ class SimSource:
         time_scale: float = 1.0,
         informative: bool = True,
         offset: float | None = None,
+        population: ReactionModel | None = None,
     ) -> None:
         try:
-            model = ReactionModel(fps=float(fps))
+            model = dataclasses.replace(population or ReactionModel(), fps=float(fps))
         except ValueError as e:
             raise SourceError(f"--fps {fps:g}: {e}") from None
         self.person = SimulatedParticipant(model, seed=participant_seed)

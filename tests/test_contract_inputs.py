@@ -284,6 +284,16 @@ CASES: list[tuple[str, list[str], dict[str, Make]]] = [
     ("online --prior", ["online", "--headless", "--prior", "{}", "--out", "{out}"], JSON_FILES),
     ("online --model", ["online", "--headless", "--model", "{}", "--out", "{out}"], MODEL_FILES),
     (
+        "online --population",
+        ["online", "--headless", "--population", "{}", "--out", "{out}"],
+        JSON_FILES,
+    ),
+    (
+        "node reaction --population",
+        ["node", "reaction", "--session", "s", "--population", "{}"],
+        JSON_FILES,
+    ),
+    (
         "online --source replay:",
         ["online", "--headless", "--source", "replay:{}", "--out", "{out}"],
         CSV_FILES,

@@ -104,6 +104,8 @@ CASES: dict[str, tuple[list[str], list[str]]] = {
     "online --port 70000": (ONLINE, ["--port", "70000"]),
     "online --restart-reaction -1": (ONLINE, ["--restart-reaction", "-1"]),
     "online --lsl-wait nan": (ONLINE, ["--lsl-wait", "nan"]),
+    "online --pickup-period 0": (ONLINE, ["--pickup-period", "0"]),
+    "online --likelihood-weight -1": (ONLINE, ["--likelihood-weight", "-1"]),
     "replay --session 0": (["replay", "{tmp}/s.db", "--out", "{out}"], ["--session", "0"]),
     "replay --time-scale -1": (REPLAY, ["--realtime", "--time-scale", "-1"]),
     "replay --seed -1": (REPLAY, ["--seed", "-1"]),
@@ -121,6 +123,8 @@ CASES: dict[str, tuple[list[str], list[str]]] = {
     "node game --step-period nan": (GAME, ["--step-period", "nan"]),
     "node game --deadline -1": (GAME, ["--deadline", "-1"]),
     "node game --start-timeout inf": (GAME, ["--start-timeout", "inf"]),
+    "node game --pickup-period inf": (GAME, ["--pickup-period", "inf"]),
+    "node game --lockstep-timeout 0": (GAME, ["--lockstep", "--lockstep-timeout", "0"]),
     "node reaction --session **": (REACTION, ["--session", "**"]),
     "node reaction --time-scale nan": (REACTION, ["--time-scale", "nan"]),
     "node reaction --seed -1": (REACTION, ["--seed", "-1"]),
@@ -131,10 +135,13 @@ CASES: dict[str, tuple[list[str], list[str]]] = {
     "node reaction --batch 0": (REACTION, ["--batch", "0"]),
     "node reaction --remeasure 1e9": (REACTION, ["--remeasure", "1e9"]),
     "node reaction --device -1": (REACTION, ["--device", "-1"]),
+    "node reaction --camera-offset -1": (REACTION, ["--camera-offset", "-1"]),
     "node agent --session ''": (AGENT, ["--session", ""]),
     "node agent --time-scale -1": (AGENT, ["--time-scale", "-1"]),
     "node agent --seed -1": (AGENT, ["--seed", "-1"]),
     "node agent --end-grace 1e9": (AGENT, ["--end-grace", "1e9"]),
+    "node agent --sync-timeout 0": (AGENT, ["--sync-timeout", "0"]),
+    "node agent --likelihood-weight nan": (AGENT, ["--likelihood-weight", "nan"]),
     "node recorder --session a?b": (RECORDER, ["--session", "a?b"]),
     "node recorder --time-scale inf": (RECORDER, ["--time-scale", "inf"]),
     "node recorder --seed -1": (RECORDER, ["--seed", "-1"]),
@@ -199,8 +206,6 @@ def _ranged_options() -> set[str]:
 
 
 def test_the_table_covers_every_ranged_option_of_every_sub_command():
-    shorthand = {"robotaxi watch": "watch", "robotaxi play": "play",
-                 "robotaxi verify-record": "verify-record"}  # fmt: skip
     covered = set()
     for argv, bad in CASES.values():
         command = " ".join(w for w in argv[:2] if not w.startswith(("-", "{")))
@@ -209,5 +214,5 @@ def test_the_table_covers_every_ranged_option_of_every_sub_command():
         covered.update(f"{command} {o}" for o in bad if o.startswith("--"))
     found = _ranged_options()
     assert len(found) > 80, "the walk over argparse found too few options: it no longer works"
-    missing = {o for o in found if o not in covered and o not in {shorthand.get(o, o)}}
+    missing = found - covered
     assert missing == set(), f"no out-of-range rows for {sorted(missing)}"

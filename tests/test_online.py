@@ -339,14 +339,16 @@ def test_without_a_display_online_runs_headless_and_says_so(cli, no_process, mon
 # --- whole sessions of the real nodes ------------------------------------------------------
 
 
-def _rrd_series(path: Path) -> dict[str, dict[int, object]]:
+def _rrd_series(
+    path: Path, prefixes: tuple[str, ...] = ("/metrics/", "/belief/")
+) -> dict[str, dict[int, object]]:
     """entity path -> {step: value} of the per-step entities of a session.rrd."""
     from rerun.chunk import RrdReader
 
     out: dict[str, dict[int, object]] = {}
     for chunk in RrdReader(str(path)).stream():
         entity = chunk.entity_path
-        if not (entity.startswith("/metrics/") or entity.startswith("/belief/")):
+        if not entity.startswith(prefixes):
             continue
         batch = chunk.to_record_batch()
         if "step" not in batch.schema.names:
@@ -823,3 +825,35 @@ def test_the_loop_learns_from_the_simulated_participant_and_not_from_the_control
     assert all(ret > 100 and tau == 1.0 for ret, tau in sim), sim  # learned the true ranking
     assert all(ret < 50 and tau < 1.0 for ret, tau in flat), flat  # found nothing to learn
     assert sum(r for r, _ in sim) > sum(r for r, _ in flat) + 300
+
+
+def test_late_updates_are_counted_in_the_summary_and_the_rrd(tmp_path):
+    """A real-time session: predictions that missed decisions are counted in the recorder's
+    summary (which the session prints) and drawn in the .rrd as /updates/late*."""
+    from app.live.protocol import Keys, Prediction, encode
+    from app.live.recorder import SessionRecorder
+    from app.live.viz import SessionViz
+    from robotaxi.level import load_level
+
+    keys = Keys("late")
+    level = load_level("8x8-blank")
+    viz = SessionViz("late", tmp_path / "session.rrd", level=level)
+    rec = SessionRecorder(tmp_path, "late", level=level, viz=viz)
+    late = {3: (0, 0.0), 5: (2, 1.4), 9: (4, 2.9)}
+    try:
+        for k in range(12):
+            rec.on_sample(_Sample(keys.screen, encode(_screen(k))))
+            rec.on_sample(_Sample(keys.step, encode(_step(k))))
+            if k in late:
+                steps, seconds = late[k]
+                p = Prediction(step=k, object="passenger", probs=(0.2, 0.3, 0.5), windows=4,
+                               late_steps=steps, late_s=seconds)  # fmt: skip
+                rec.on_sample(_Sample(keys.prediction, encode(p)))
+            rec.on_sample(_Sample(keys.belief, encode(_belief(k, k, 0))))
+    finally:
+        rec.close(drain=0.2)
+    s = rec.summary()
+    assert (s["late"], s["late_max_steps"], s["late_max_s"]) == (2, 4, 2.9)
+    series = _rrd_series(tmp_path / "session.rrd", prefixes=("/updates/",))
+    assert [v for _, v in sorted(series["/updates/late"].items())] == [[0.0], [1.0], [2.0]]
+    assert sorted(v[0] for v in series["/updates/late_steps"].values()) == [0.0, 2.0, 4.0]

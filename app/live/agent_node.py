@@ -55,6 +55,7 @@ NAME = "agent"
 SUBSCRIBED: tuple[str, ...] = ("step", "frames", "offset", "sync", "end")
 DEFAULT_END_GRACE = 3.0  # game seconds: the frames after the last step that its window needs
 DEFAULT_SYNC_TIMEOUT = 10.0  # real seconds a lockstep decision waits for the frame source
+DEFAULT_LIKELIHOOD_WEIGHT = 1.0
 _POLL_S = 0.1  # how often the worker looks at the stop flag while the queue is empty
 _LINGER_S = 0.3  # real seconds between the last publication and closing the session
 
@@ -81,6 +82,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         choices=POLICIES,
         default="map",
         help="plan with the MAP ranking (ties broken fairly) or a Thompson sample (default map)",
+    )
+    g.add_argument(
+        "--likelihood-weight",
+        type=float_in(0.0, 10.0),
+        default=DEFAULT_LIKELIHOOD_WEIGHT,
+        metavar="W",
+        help="each event moves the belief by W times its log-likelihood (default"
+        f" {DEFAULT_LIKELIHOOD_WEIGHT:g}); below 1 tempers it: one person's events are not"
+        " independent, and untempered the belief grows over-confident",
     )
     g.add_argument(
         "--level", default="8x8-blank", help="the game's level: must match the game node's"
@@ -175,8 +185,9 @@ def run(args: argparse.Namespace) -> int:
     model = load_model(args.model)
     prior = read_prior(args.prior)
     learner = OnlineLearner(
-        model, args.level, prior, policy=args.policy, seed=args.seed, anchors=args.anchors
-    )
+        model, args.level, prior, policy=args.policy, seed=args.seed, anchors=args.anchors,
+        weight=getattr(args, "likelihood_weight", DEFAULT_LIKELIHOOD_WEIGHT),
+    )  # fmt: skip
     node = AgentNode(
         learner,
         Keys(args.session),

@@ -110,6 +110,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="draws the simulated participant (default: --seed)",
     )
     p.add_argument(
+        "--population",
+        default=None,
+        metavar="NAME|FILE",
+        help="sim and flat: who the simulated participant is, a packaged population"
+        " (default, second) or a population file, as for simulate-dataset (default: default)",
+    )
+    p.add_argument(
         "--camera-offset",
         type=float_in(0.0, 3600.0),
         default=None,
@@ -473,6 +480,11 @@ def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
         from app.outputs import check_output_dir
 
         check_output_dir(args.openface_out, what="OpenFace output folder")
+    population = None
+    if args.population is not None:
+        from reaction.simulator import load_population
+
+        population = load_population(args.population)[0]  # names the file on an error
     source = open_source(
         spec,
         seed=int(getattr(args, "seed", 0) or 0),
@@ -482,6 +494,7 @@ def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
         device=args.device,
         out_dir=None if args.openface_out is None else Path(args.openface_out),
         camera_offset=args.camera_offset,
+        population=population,
     )
     try:
         node = _Node(args, source)

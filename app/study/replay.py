@@ -693,6 +693,7 @@ def settings_from_agent_options(agent: dict[str, Any], source: str | Path) -> Ag
             "level": agent.get("level", "8x8-blank"),
             "anchors": agent.get("anchors", "step"),
             "seed": agent.get("seed", 0),
+            "weight": agent.get("likelihood_weight", 1.0),
         },
         str(source),
     )
