@@ -490,3 +490,34 @@ def test_the_agent_subscribes_to_nothing_of_the_participants_side(lockstep_node)
     while not step.matching_status.matching and time.monotonic() < deadline:
         time.sleep(0.02)
     assert step.matching_status.matching and not pub.matching_status.matching
+
+
+def test_an_end_that_overtakes_the_last_step_waits_for_it(lockstep_node):
+    """Two keys, either order: the end published after the last step may arrive first. The
+    agent still answers that step, and the step's event ends at the end, not at the step
+    before (which would change its windows)."""
+    world, node, _, thread, result = lockstep_node
+    loop = GameLoop(load_level(LEVEL), steps=3, seed=0, lockstep=True)
+    world.put("offset", encode(Offset(OFFSET, 0.0, 0.0)))
+    world.put("step", encode(loop.start()))
+    world.put("sync", encode(Sync(0, OFFSET, 0)))
+    for k in (1, 2):
+        loop.offer(world.wait_action(k), 0.0)
+        out = loop.advance(loop.due(k))
+        world.put("step", encode(dataclasses.replace(out.step, object="passenger")))
+        world.put("sync", encode(Sync(k, loop.due(k) + OFFSET, 0)))
+    loop.offer(world.wait_action(3), 0.0)
+    last = dataclasses.replace(loop.advance(loop.due(3)).step, object="parked_car")
+    _, end = loop.finish(loop.due(3) + PERIOD)
+    world.put("end", encode(end))  # first
+    time.sleep(0.3)
+    assert node.learner.counts["events"] == 1  # step 1's; the end is held, not taken
+    world.put("step", encode(last))
+    world.put("sync", encode(Sync(3, loop.due(3) + OFFSET, 0)))
+    world.put("sync", encode(Sync(3, loop.due(3) + OFFSET + 3.0, 0, final=True)))
+    thread.join(TIMEOUT)
+    assert result == [0] and world.wait_action(4).step == 4
+    assert node.learner.counts["events"] == 3 and node.unsynced == 0
+    with world.cond:
+        preds = {p.step: p for p in world.predictions}
+    assert sorted(preds) == [1, 2, 3] and preds[3].object == "parked_car"

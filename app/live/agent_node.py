@@ -259,7 +259,9 @@ class AgentNode:
         self._queue: queue.PriorityQueue[tuple[int, int, str, Any]] = queue.PriorityQueue()
         self._seq = itertools.count()
         self._stop = threading.Event()
-        self._ended: float | None = None  # monotonic time End was received
+        self._ended: float | None = None  # monotonic time End was taken in
+        self._end: Any = None  # an End that came before the last step it counts (two keys)
+        self._end_since = 0.0
         self._last_step = False  # the episode's last step has been seen
         self.inputs: Any = None  # (topic, payload) -> None: records what the worker consumed
         # lockstep: the step whose answer waits for the frame source, and since when
@@ -332,6 +334,8 @@ class AgentNode:
         while not self._stop.is_set():
             if self._waiting is not None:
                 self._decide_if_ready(pubs)
+            if self._end is not None and time.monotonic() - self._end_since >= self.sync_timeout:
+                self._take_end(pubs)  # its last step never came: end with what there is
             if self._ended is not None and self._waiting is None and self._end_over():
                 return
             try:
@@ -346,14 +350,17 @@ class AgentNode:
             msg = self.decoder.decode(kind, payload)
             if msg is None:
                 continue
-            if self.inputs is not None:  # in the order consumed: exact replay needs it
-                self.inputs(kind, payload)
+            if self.inputs is not None and kind != "end":  # in the order consumed: exact
+                self.inputs(kind, payload)  # replay needs it (the end: once taken in)
             if kind == "step":
                 self._on_step(pubs, msg)
             elif kind == "end":
-                if self._ended is None:
-                    self._ended = time.monotonic()
-                    self._publish_predictions(pubs, self.learner.on_end(msg))
+                if self._ended is None and self._end is None:
+                    # messages on two keys may arrive in either order: the end waits for the
+                    # last step it counts, whose event ends with it
+                    self._end, self._end_since = (msg, payload), time.monotonic()
+                    if self.step >= msg.steps:
+                        self._take_end(pubs)
             elif kind == "sync":
                 if self._sync is not None and msg.frames < self._sync.frames:
                     self._frames_in = 0  # a restarted frame source counts afresh
@@ -363,6 +370,13 @@ class AgentNode:
                 self._publish_predictions(pubs, self.learner.on_frames(msg))
             else:
                 self._publish_predictions(pubs, self.learner.on_offset(msg))
+
+    def _take_end(self, pubs: Publishers) -> None:
+        (end, payload), self._end = self._end, None
+        self._ended = time.monotonic()
+        if self.inputs is not None:
+            self.inputs("end", payload)
+        self._publish_predictions(pubs, self.learner.on_end(end))
 
     def _end_over(self) -> bool:
         """After End: done once no event waits for frames, or the grace has passed; in a
@@ -393,6 +407,8 @@ class AgentNode:
         if self.reaction_alive is False and self._gap_start is not None:
             self._gap_steps += 1
         self._publish_predictions(pubs, self.learner.on_step(msg))
+        if self._end is not None and msg.step >= self._end[0].steps:
+            self._take_end(pubs)
         if msg.lockstep:
             self._waiting = (msg, time.monotonic())
             self._decide_if_ready(pubs)

@@ -412,12 +412,16 @@ class _Node:
         next_measure = time.monotonic()
         waiting_logged = False
         tail_end: float | None = None
+        ended_at: float | None = None
         while not self.stop.is_set():
             if self.lockstep:  # driven by the steps alone
                 self.drain(wait=_POLL)
                 if self.ended is not None and not self.steps:
-                    self.finish()
-                    return
+                    # the end may overtake the last step (another key): wait for it, a while
+                    ended_at = ended_at or time.monotonic()
+                    if self.last_step >= self.ended.steps or time.monotonic() - ended_at > 5.0:
+                        self.finish()
+                        return
                 continue
             if self.lockstep is None and self.ended is None:
                 self.drain(wait=_POLL)  # the first step says how the session runs
