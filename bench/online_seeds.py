@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import math
 import re
 import subprocess
@@ -43,6 +42,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import machine_line
 from online import ROOT, run_online
+
+from app.live.recorder import reproducible_record
 
 DEFAULT_ROWS = "sim/map,sim/thompson,flat/map,second-sim/map,second-sim/thompson,second-flat/map"
 
@@ -90,23 +91,6 @@ def read_session(out: Path) -> dict:
         "events": int(last["events"]) if last["events"] else 0,
         "fallbacks": sum(r["fallback"] == "1" for r in rows),
         "unsynced": unsynced,
-    }
-
-
-def session_record(out: Path) -> dict:
-    """What a session did, less every wall-clock figure (columns and keys holding ``wall``)."""
-
-    def table(name: str) -> list[list[str]]:
-        with open(out / name, newline="", encoding="utf-8") as f:
-            rows = list(csv.reader(f))
-        keep = [i for i, c in enumerate(rows[0]) if "wall" not in c]
-        return [[r[i] for i in keep] for r in rows]
-
-    preds = [json.loads(line) for line in (out / "predictions.jsonl").read_text().splitlines()]
-    return {
-        "steps": table("steps.csv"),
-        "belief": table("belief.csv"),
-        "predictions": [{k: v for k, v in p.items() if "wall" not in k} for p in preds],
     }
 
 
@@ -219,7 +203,7 @@ def main() -> int:
             if args.twice:
                 code2, _, _ = run_online(options(row, seed, args, model), out.with_name(
                     out.name + "-again"), args.timeout)  # fmt: skip
-                same = code2 == 0 and session_record(out) == session_record(
+                same = code2 == 0 and reproducible_record(out) == reproducible_record(
                     out.with_name(out.name + "-again")
                 )
                 res.differ += not same

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from app.live.protocol import BeliefState, Screen, Step
-from app.live.recorder import STEPS_COLUMNS, StepTable, true_hypothesis
+from app.live.recorder import STEPS_COLUMNS, StepTable, reproducible_record, true_hypothesis
 from app.live.supervisor import NodeFailed, NodeSpec, Supervisor, pid_alive
 from belief import HYPOTHESES, TRUE_HYPOTHESIS, kendall_tau
 
@@ -609,24 +609,6 @@ def test_the_recorder_writes_rows_as_they_come_and_counts_garbage(tmp_path):
 # --- reproducible sessions -----------------------------------------------------------------
 
 
-def _session_record(out: Path) -> dict[str, object]:
-    """What a session says it did, less every figure of the wall clock (the columns and keys
-    whose names hold ``wall``): steps.csv, the belief trace, the predictions."""
-
-    def table(name: str) -> list[list[str]]:
-        with open(out / name, newline="") as f:
-            rows = list(csv.reader(f))
-        keep = [i for i, c in enumerate(rows[0]) if "wall" not in c]
-        return [[r[i] for i in keep] for r in rows]
-
-    preds = [json.loads(line) for line in (out / "predictions.jsonl").read_text().splitlines()]
-    return {
-        "steps.csv": table("steps.csv"),
-        "belief.csv": table("belief.csv"),
-        "predictions": [{k: v for k, v in p.items() if "wall" not in k} for p in preds],
-    }
-
-
 def _burn() -> subprocess.Popen:
     return subprocess.Popen([PY, "-c", "while True: pass"], start_new_session=True)
 
@@ -649,7 +631,7 @@ def test_the_same_seed_gives_the_same_session_at_any_speed_and_under_load(tmp_pa
             for b in burners:
                 b.kill()
                 b.wait(timeout=10)
-        runs[name] = _session_record(out)
+        runs[name] = reproducible_record(out)
         summary = _read(out / "events.log")
         assert "lockstep, 0 decisions without their sync" in summary
         assert re.search(r"game: 16 steps \(done\).* 0 fallbacks", summary)
@@ -748,7 +730,7 @@ def test_the_agent_acts_the_same_whatever_the_participants_side_says(tmp_path):
     inputs = read_input_log(out / INPUTS_FILE)
     assert {t for t, _, _ in inputs} == {"step", "frames", "offset", "sync", "end", "decide"}
     rows = _rows(out / "steps.csv")
-    recorded = _session_record(out)
+    recorded = reproducible_record(out)
     assert any(float(r["reward"]) for r in rows), "the session took objects"
     rng = np.random.default_rng(0)
 

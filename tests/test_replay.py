@@ -160,7 +160,7 @@ def test_the_input_log_keeps_what_was_written_and_drops_a_cut_record(tmp_path):
     with pytest.raises(ReplayError, match="corrupt"):
         read_input_log(path)
     path.write_bytes(b"EMPI\x01\x00")  # recorded before protocol version 2
-    with pytest.raises(ReplayError, match="version 1 .recorded before the live protocol's"):
+    with pytest.raises(ReplayError, match=r"version 1 \(recorded before the live protocol's"):
         read_input_log(path)
 
 

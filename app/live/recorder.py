@@ -549,6 +549,26 @@ class SessionRecorder:
         }
 
 
+def reproducible_record(folder: Path) -> dict[str, Any]:
+    """What a recorded session did, less every wall-clock figure (the columns and keys whose
+    names hold ``wall``): its steps.csv, belief trace and predictions. Two lockstep sessions
+    with the same seed and options give equal records, at any speed."""
+
+    def table(name: str) -> list[list[str]]:
+        with open(folder / name, newline="", encoding="utf-8") as f:
+            rows = list(csv.reader(f))
+        keep = [i for i, c in enumerate(rows[0]) if "wall" not in c] if rows else []
+        return [[r[i] for i in keep] for r in rows]
+
+    lines = (folder / "predictions.jsonl").read_text(encoding="utf-8").splitlines()
+    preds = [json.loads(line) for line in lines if line.strip()]
+    return {
+        "steps.csv": table("steps.csv"),
+        "belief.csv": table("belief.csv"),
+        "predictions": [{k: v for k, v in p.items() if "wall" not in k} for p in preds],
+    }
+
+
 def _feature_index() -> dict[str, tuple[str, int]]:
     from reaction.schema import AU_R_COLUMNS, POSE_COLUMNS
 
