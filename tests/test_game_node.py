@@ -27,6 +27,7 @@ from app.live.bus import BusConfig, free_loopback_port, open_session
 from app.live.game_loop import (
     ACCEPTED,
     DUPLICATE,
+    FINAL,
     HEADING_CODES,
     LATE,
     OTHER_STEP,
@@ -202,7 +203,10 @@ def test_events_end_when_the_next_step_starts_and_end_follows_the_last_step():
     event, end = loop.finish(times[-1] + 0.75 + 0.002)
     assert event == Event(step=last, t=times[-1], end=times[-1] + 0.75, object=steps[-1].object)
     assert end == End(steps=last, game_t=times[-1] + 0.752, reason="done")
-    assert loop.offer(_action(last + 1, 0), arrived=99.0) == OTHER_STEP  # answering the end
+    # the answer to the last step: nothing to apply, but a lockstep end waits for it
+    assert not loop.final_answered
+    assert loop.offer(_action(last + 1, 0), arrived=99.0) == FINAL and loop.final_answered
+    assert loop.offer(_action(last + 1, 0), arrived=99.0) == OTHER_STEP  # a second one
 
 
 def test_no_event_for_a_final_step_without_reward_and_stop_ends_early():
@@ -364,7 +368,7 @@ class EchoAgent:
             msg = self.decoder.decode("step", sample.payload.to_bytes())
             self.steps.append(msg)
             self.got_step.set()
-            if msg is None or msg.last:
+            if msg is None:
                 return
             if self.delay:
                 time.sleep(self.delay)
@@ -490,7 +494,7 @@ def test_lockstep_waits_for_a_slow_agent_and_keeps_game_time(node_factory, agent
     assert all(s.action == agent.sent[s.step] for s in steps[1:])
     assert [s.game_t for s in steps] == [k * 0.75 for k in range(13)]  # due times, exactly
     assert agent.ends[0].game_t == 13 * 0.75
-    assert "0 fallbacks" in out and "lockstep: held 12 steps" in out, out
+    assert "0 fallbacks" in out and "lockstep: held 13 steps" in out, out  # and its answer
 
 
 def test_a_lockstep_step_falls_back_after_its_timeout(node_factory, agent_factory):
@@ -498,7 +502,7 @@ def test_a_lockstep_step_falls_back_after_its_timeout(node_factory, agent_factor
                         "--lockstep-timeout", "0.2", "--wait-for", "none")  # fmt: skip
     rc, out, err = node.wait()
     assert rc == 0, err
-    assert "3 fallbacks" in out and "this session is not reproducible" in out
+    assert "3 fallbacks" in out and "4 steps went on without their answer" in out
 
 
 def test_pickup_steps_stay_on_screen_longer():

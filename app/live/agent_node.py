@@ -43,7 +43,7 @@ import numpy as np
 
 from app.argtypes import float_in
 from app.errors import CommandError
-from app.live.bus import BusConfig, Publishers, bus_config_from_args, open_session
+from app.live.bus import LINGER_S, BusConfig, Publishers, bus_config_from_args, open_session
 from app.live.learner import POLICIES, OnlineLearner
 from app.live.protocol import BeliefState, Keys, Prediction, Step, Sync, encode
 from app.live.signals import install_stop_signals
@@ -57,7 +57,6 @@ DEFAULT_END_GRACE = 3.0  # game seconds: the frames after the last step that its
 DEFAULT_SYNC_TIMEOUT = 10.0  # real seconds a lockstep decision waits for the frame source
 DEFAULT_LIKELIHOOD_WEIGHT = 1.0
 _POLL_S = 0.1  # how often the worker looks at the stop flag while the queue is empty
-_LINGER_S = 0.3  # real seconds between the last publication and closing the session
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -271,7 +270,7 @@ class AgentNode:
         self._syncs_seen = False  # the frame source speaks lockstep
         self.unsynced = 0  # lockstep decisions taken without their sync
         self._no_syncs = False  # the frame source let a whole timeout pass without a sync
-        self._last_lockstep = False  # the newest step's lockstep flag
+        self._lockstep = False  # the newest step's lockstep flag
 
     # --- callbacks (zenoh's threads): enqueue only -------------------------------------------
 
@@ -318,7 +317,7 @@ class AgentNode:
                 self._publish_prediction(pubs, p)
             self._publish_belief(pubs)
             # zenoh has no flush: closing at once can lose the last messages still queued
-            time.sleep(_LINGER_S)
+            time.sleep(LINGER_S)
         finally:
             for h in reversed(handles):
                 with contextlib.suppress(Exception):
@@ -387,10 +386,6 @@ class AgentNode:
             return done or waited >= self.sync_timeout
         return self.learner.pending == 0 or waited >= self.end_grace / self.time_scale
 
-    @property
-    def _lockstep(self) -> bool:
-        return self._last_lockstep
-
     def _expect_syncs(self) -> bool:
         """Whether to wait for the frame source: it is not gone, and it has sent a sync or
         may still (it has not let a whole timeout pass without one)."""
@@ -403,7 +398,7 @@ class AgentNode:
         self.step = max(self.step, msg.step)
         self.steps_seen += 1
         self._last_step = self._last_step or msg.last
-        self._last_lockstep = msg.lockstep
+        self._lockstep = msg.lockstep
         if self.reaction_alive is False and self._gap_start is not None:
             self._gap_steps += 1
         self._publish_predictions(pubs, self.learner.on_step(msg))

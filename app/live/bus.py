@@ -187,6 +187,12 @@ def open_session(config: BusConfig) -> Any:
         raise CommandError(f"zenoh ({endpoints})", f"the session did not open: {what}") from None
 
 
+LINGER_S = 0.3
+"""Real seconds a node waits between its last publication and closing its session: zenoh has no
+flush, and a session closed at once can lose the messages still queued (the tail of frames
+after the end, the end itself)."""
+
+
 @dataclass
 class Publishers:
     """A node's publishers, declared once with the congestion control each topic needs:

@@ -123,6 +123,7 @@ def state_from_step(level: Level, msg: Step) -> State:
 # --- the episode ---------------------------------------------------------------------------
 
 ACCEPTED, LATE, DUPLICATE, OTHER_STEP = "accepted", "late", "duplicate", "other step"
+FINAL = "final"
 
 
 @dataclass(frozen=True)
@@ -183,6 +184,7 @@ class GameLoop:
         self.counts: Counter[str] = Counter()
         self.started = False
         self.ended: End | None = None
+        self.final_answered = False  # the agent answered the last step (see offer)
         self._action: Action | None = None  # accepted for step k + 1
         self._step_t: list[float] = []  # game_t of each published step (0 = the start)
         self._due: list[float] = [0.0]  # due time of each step taken (0 = the start)
@@ -252,8 +254,12 @@ class GameLoop:
         ``accepted`` (for the next step, by its deadline, the first one), ``late`` (after the
         deadline or for a step already taken), ``duplicate`` (a second one for the next step:
         the first stands) or ``other step`` (for a step after the next, or after the last
-        step - an agent may answer the final ``Step``: ignored)."""
+        step). The answer to the final ``Step`` is ``final``: nothing to apply, but a
+        lockstep episode ends only once the agent has given it (:attr:`final_answered`)."""
         nxt = self.k + 1
+        if self.done and action.step == self.steps + 1 and not self.final_answered:
+            self.final_answered = True
+            return FINAL
         if action.step > nxt or action.step > self.steps:
             verdict = OTHER_STEP  # beyond the next step (or the episode): not ours to judge
         elif action.step < nxt or arrived > self.deadline(nxt):

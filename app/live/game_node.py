@@ -38,7 +38,7 @@ from typing import Any
 
 from app.argtypes import POSITIVE_INT, float_in
 from app.errors import EXIT_OK, CommandError
-from app.live.bus import Publishers, bus_config_from_args, open_session
+from app.live.bus import LINGER_S, Publishers, bus_config_from_args, open_session
 from app.live.clock import SessionClock
 from app.live.game_loop import LATE, GameLoop
 from app.live.protocol import Clock, Decoder, End, Keys, Message, check_session_id, encode
@@ -215,6 +215,7 @@ class _Node:
         self.pubs: Publishers | None = None
         self._declared: list[Any] = []
         self.held: list[float] = []  # lockstep: real seconds each late action was waited for
+        self.unanswered = 0  # lockstep: steps (or the end) that went on without their answer
 
     # -- zenoh callbacks (zenoh's threads: keep them short, never raise) --
     def _on_action(self, sample: Any) -> None:
@@ -245,6 +246,8 @@ class _Node:
         ]
 
     def close(self) -> None:
+        if self.session is not None:
+            time.sleep(LINGER_S)  # the end must leave before the session goes
         if self.pubs is not None:
             self.pubs.close()
         for d in reversed(self._declared):
@@ -332,13 +335,14 @@ class _Node:
             time.sleep(min(left, slice_))
 
     def wait_for_action(self, due: float) -> bool:
-        """Lockstep: hold the game clock at ``due`` until the next step's action has come or
-        ``--lockstep-timeout`` has passed; False if stopped first."""
-        if self.loop.has_action:
+        """Lockstep: hold the game clock at ``due`` until the next step's action has come (or,
+        after the last step, its answer: the agent decided it before the end can overtake
+        it) or ``--lockstep-timeout`` has passed; False if stopped first."""
+        if self._answered():
             return True
         began = time.monotonic()
         give_up = began + self.args.lockstep_timeout
-        while not self.loop.has_action and time.monotonic() < give_up:
+        while not self._answered() and time.monotonic() < give_up:
             if self.stop.is_set():
                 return False
             if self.window is not None and not self.window.tick():
@@ -346,9 +350,14 @@ class _Node:
                 return False
             self.drain(wait=_SLICE if self.window is None else 1.0 / _FPS)
         self.held.append(time.monotonic() - began)
+        if not self._answered():
+            self.unanswered += 1  # the step goes on (or the end goes out) without it
         assert self.clock is not None
         self.clock.set(due)  # the time waited never happened in the game
         return True
+
+    def _answered(self) -> bool:
+        return self.loop.final_answered if self.loop.done else self.loop.has_action
 
     def publish_step(self, out: Any) -> None:
         """A step: the participant's side first (a simulated participant joins the two), then
@@ -382,6 +391,9 @@ class _Node:
         due = loop.due(loop.steps + 1)
         if not self.wait_until(due):
             return self._stopped()
+        self.drain()
+        if loop.lockstep and not self.wait_for_action(due):
+            return self._stopped()
         event, end = loop.finish(due if loop.lockstep else self.clock.now())
         self.put(self.keys.event, event)
         self.put(self.keys.end, end)
@@ -400,8 +412,11 @@ class _Node:
         if loop.lockstep:
             longest = max(self.held, default=0.0)
             held = f", lockstep: held {len(self.held)} steps (longest {longest:.3f} s real)"
-            if c["fallback"]:
-                held += f"; {c['fallback']} steps fell back: this session is not reproducible"
+            if self.unanswered:
+                held += (
+                    f"; {self.unanswered} steps went on without their answer: this session is"
+                    " not reproducible"
+                )
         return (
             f"game: {loop.k} steps ({loop.ended.reason if loop.ended else 'not started'}),"
             f" earnings {loop.earnings:+g}, {c['fallback']} fallbacks, {c[LATE]} late actions,"

@@ -45,7 +45,7 @@ from typing import Any
 
 from app.argtypes import NON_NEGATIVE_INT, SEED, float_in
 from app.errors import EXIT_OK
-from app.live.bus import Publishers, bus_config_from_args, open_session
+from app.live.bus import LINGER_S, Publishers, bus_config_from_args, open_session
 from app.live.clock import OffsetEstimate, estimate_offset
 from app.live.protocol import (
     MAX_FRAMES_PER_MESSAGE,
@@ -204,8 +204,8 @@ class _Node:
         self.refused: dict[str, int] = {}
         self.frames_sent = 0
         self.messages_sent = 0
-        self.synced = 0
         self.ended: End | None = None
+        self._told_realtime = False  # logged that a lockstep game gets a real-time source
 
     # -- zenoh callbacks (zenoh's threads: keep them short, never raise) --
     def _inbox(self, kind: str) -> Callable[[Any], None]:
@@ -234,6 +234,8 @@ class _Node:
         ]
 
     def close(self) -> None:
+        if self.session is not None:
+            time.sleep(LINGER_S)  # the last frames and sync must leave before the session goes
         for d in reversed(self._declared):
             with contextlib.suppress(Exception):
                 d.undeclare()
@@ -305,7 +307,8 @@ class _Node:
             elif isinstance(msg, Step) and msg.step > max(self.last_step, *self._queued()):
                 if self.lockstep is None:
                     self._begin(msg)
-                elif msg.lockstep and not self.lockstep and not self.steps and self.last_step < 0:
+                elif msg.lockstep and not self.lockstep and not self._told_realtime:
+                    self._told_realtime = True
                     _log(
                         f"the game runs --lockstep, but --source {self.args.source} runs in"
                         " real time: this session will not be reproducible"
