@@ -839,3 +839,23 @@ def test_late_updates_are_counted_in_the_summary_and_the_rrd(tmp_path):
     series = _rrd_series(tmp_path / "session.rrd", prefixes=("/updates/",))
     assert [v for _, v in sorted(series["/updates/late"].items())] == [[0.0], [1.0], [2.0]]
     assert sorted(v[0] for v in series["/updates/late_steps"].values()) == [0.0, 2.0, 4.0]
+
+
+def test_a_replayed_recording_gives_the_same_session_at_any_speed(tmp_path, tiny_dataset):
+    """--source replay: a recording follows the game clock too (it starts with the episode):
+    lockstep by default, the same session at 3x and 200x."""
+    csv_path = tiny_dataset / "P01" / "episode_1" / "frames.csv"
+    runs = {}
+    for scale in (3.0, 200.0):
+        out = tmp_path / f"x{scale:g}"
+        cmd = _online(out, "--source", f"replay:{csv_path}", "--seed", "1", steps=24,
+                      time_scale=scale)  # fmt: skip
+        proc = _start(cmd, tmp_path / "log")
+        try:
+            assert proc.wait(timeout=120) == 0, _read(tmp_path / "log")
+        finally:
+            _stop(proc, out)
+        assert "lockstep, 0 decisions without their sync" in _read(out / "events.log")
+        runs[scale] = reproducible_record(out)
+    assert runs[3.0] == runs[200.0]
+    assert any(p["probs"] for p in runs[3.0]["predictions"])
