@@ -1289,35 +1289,3 @@ def _frames(path: Path, rows: list[tuple]) -> tuple[np.ndarray, ...]:
     confidence = None if n == 0 or any(x is None for x in conf) else np.array(conf, float)
     return t, success, frames, confidence, vals
 
-
-def write_throughput(
-    path: str | os.PathLike[str], *, frames: int = 30_000, ledger_every: int = 300
-) -> dict[str, float]:
-    """Measure how fast a new store at ``path`` takes frames one call at a time (as a live
-    source delivers them), with a step every 24 frames and a durable ledger entry every
-    ``ledger_every`` frames. Returns frames per second, how many 30-frames/s sessions that
-    would carry, and the median ledger append in milliseconds (for bench scripts)."""
-    z6, z17, z18 = np.zeros(6), np.zeros(17), np.zeros(18)
-    ledger_ms: list[float] = []
-    with Store.open(path) as s:
-        s.add_participant("BENCH", consent_data=True, consent_video=False)
-        sid = s.start_session("BENCH", "collect", {"bench": True})
-        eid = s.start_episode(sid, 1, name="bench", kind="mixed", seed=0, level="bench",
-                              skin=None, source="bench")  # fmt: skip
-        t0 = time.perf_counter()
-        for i in range(frames):
-            s.add_frames(eid, [Frame(i / 30, True, z6, z17, z18, i)])
-            if i % 24 == 0:
-                s.add_step(eid, i // 24, i / 30, "keep", 0.0, None, {"i": i})
-            if i % ledger_every == 0:
-                t1 = time.perf_counter()
-                s.ledger_append("BENCH", f"bench/{i}", "earnings", 1.0, "bench")
-                ledger_ms.append((time.perf_counter() - t1) * 1e3)
-        s.flush()
-        elapsed = time.perf_counter() - t0
-    rate = frames / elapsed
-    return {
-        "frames_per_s": rate,
-        "sessions_at_30fps": rate / 30,
-        "ledger_append_ms_median": float(np.median(ledger_ms)),
-    }
