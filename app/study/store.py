@@ -1288,4 +1288,3 @@ def _frames(path: Path, rows: list[tuple]) -> tuple[np.ndarray, ...]:
     frames = None if n == 0 or any(x is None for x in frame) else np.array(frame, int)
     confidence = None if n == 0 or any(x is None for x in conf) else np.array(conf, float)
     return t, success, frames, confidence, vals
-
