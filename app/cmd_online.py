@@ -8,10 +8,11 @@ source) and the agent as three OS processes talking over zenoh on this machine, 
 the prior, the frame source's file or binary, the output folder - is checked before any
 process starts.
 
-Its own zenoh session listens on ``tcp/127.0.0.1:PORT`` (``--port``, default a free one) and
-every node connects there (``--connect``), each listening on 127.0.0.1 only. ``empathic node
-NAME`` runs one node alone, e.g. on another machine, with the same ``--session`` and bus
-options (docs/protocol.md).
+Its own zenoh session is the session's hub (a router) on a unix socket inside the run folder
+(no TCP port at all unless ``--port`` asks for one on 127.0.0.1); every node is a client of it
+and listens nowhere, so only this user's processes can join. ``empathic node NAME`` runs one
+node alone, e.g. on another machine, with the same ``--session`` and bus options
+(docs/protocol.md).
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from app.argtypes import POSITIVE_INT, SEED, float_in, int_in
-from app.errors import EXIT_INTERRUPTED, EXIT_OK, CommandError
+from app.errors import EXIT_INTERRUPTED, EXIT_OK, EXIT_VERDICT, CommandError
 
 NODES = ("game", "reaction", "agent")
 STUDY_STEP_PERIOD = 0.75
@@ -272,18 +273,22 @@ def register(commands: argparse._SubParsersAction) -> None:
 
     node = commands.add_parser(
         "node",
-        help="run one node of a live session alone (game, reaction, agent, recorder)",
+        help="run one node of a live session alone (game, reaction, agent, recorder, hub)",
         description="Run one node of a live session in this process, e.g. on another machine:"
-        " give every node the same --session and connect them (--connect/--listen; by"
-        " default a node listens on 127.0.0.1 only). 'empathic node NAME --help' lists the"
-        " node's options. The recorder writes a session folder (--out DIR) from the bus.",
+        " start the hub where every machine can reach it (--listen tcp/LAN-ADDRESS:7447),"
+        " then every other node with the same --session and --connect to the hub (a node"
+        " that only connects is a zenoh client and listens nowhere). --tls DIR (empathic"
+        " keys) admits only the session's certified nodes, each to its role's keys."
+        " 'empathic node NAME --help' lists the node's options. The recorder writes a"
+        " session folder (--out DIR) from the bus.",
         add_help=True,
     )
     node.add_argument(
         "node_name",
-        choices=(*NODES, "recorder"),
+        choices=(*NODES, "recorder", "hub"),
         metavar="NAME",
-        help="game, reaction, agent or recorder",
+        help="game, reaction, agent, recorder, or hub (the router the others connect to"
+        " across machines)",
     )
     node.add_argument(
         "node_args", nargs=argparse.REMAINDER, metavar="...", help="the node's options"
@@ -321,6 +326,7 @@ def node_module(name: str) -> Any:
 def node_parser(name: str, cls: type = argparse.ArgumentParser) -> argparse.ArgumentParser:
     """The full parser of ``empathic node NAME``: the common options and the node's own."""
     p = cls(prog=f"empathic node {name}", description=f"The {name} node of a live session.")
+    p.set_defaults(bus_role=name)  # the certificate a --tls node presents is its role's
     add_common_options(p)
     if name == "recorder":
         add_recorder_arguments(p)
@@ -484,14 +490,33 @@ class Plan:
 
     out: Path
     session: str
-    port: int
+    port: int | None  # --port: the hub also listens on tcp/127.0.0.1:PORT
+    socket: Path  # the hub's unix socket
     level: Any
     node_args: dict[str, list[str]]  # node -> its command-line options
     node_options: dict[str, dict[str, Any]]  # node -> its parsed options, for config.json
 
 
-def _bus_args(port: int) -> list[str]:
-    return ["--mode", "peer", "--listen", "tcp/127.0.0.1:0", "--connect", f"tcp/127.0.0.1:{port}"]
+SOCKET_FILE = "zenoh.sock"
+_UNIX_PATH_MAX = 100  # sun_path holds 108 bytes on Linux, 104 on macOS
+
+
+def hub_socket(out: Path) -> Path:
+    """Where the session's hub listens: ``OUT/zenoh.sock`` - inside the 0700 run folder, so
+    that connecting needs this user's rights - or, when that path is too long for a unix
+    socket, the same file in a private folder of the temporary directory."""
+    path = out.resolve() / SOCKET_FILE
+    if len(os.fsencode(path)) <= _UNIX_PATH_MAX:
+        return path
+    import secrets
+    import tempfile
+
+    name = f"empathic-{os.getuid()}-{secrets.token_hex(6)}"  # unique: made at run time, 0700
+    return Path(tempfile.gettempdir()) / name / SOCKET_FILE
+
+
+def _bus_args(socket_path: Path) -> list[str]:
+    return ["--mode", "client", "--connect", f"unixsock-stream/{socket_path}"]
 
 
 def plan_session(args: argparse.Namespace) -> Plan:
@@ -525,12 +550,12 @@ def plan_session(args: argparse.Namespace) -> Plan:
     inputs.append(_check_population(args.population, args.source))
     check_output_dir(out, SESSION_FILES, inputs=inputs, force=args.force, what="session folder")
     session = args.session or _session_from_folder(out)
-    port = args.port if args.port is not None else _free_port()
     if getattr(args, "store", None) is None and getattr(args, "participant", None) is not None:
         raise CommandError("--participant", "only with --store")
     if args.wait_for_source and args.source.kind != "external":
         raise CommandError("--wait-for-source", "only with --source external")
     nodes = ["agent", "game"] if args.source.kind == "external" else ["agent", "reaction", "game"]
+    socket_path = hub_socket(out)
     node_args: dict[str, list[str]] = {}
     node_options: dict[str, dict[str, Any]] = {}
     taken: set[str] = set()
@@ -544,7 +569,7 @@ def plan_session(args: argparse.Namespace) -> Plan:
             repr(args.time_scale),
             "--seed",
             str(args.seed),
-            *_bus_args(port),
+            *_bus_args(socket_path),
         ]
         for dest, flag in PASSED.items():
             value = getattr(args, dest)
@@ -584,7 +609,31 @@ def plan_session(args: argparse.Namespace) -> Plan:
         args.participant = check_online_store(
             args.store, pid, args.source.kind, out=out, inputs=inputs
         )
-    return Plan(out, session, port, level, node_args, node_options)
+    return Plan(out, session, args.port, socket_path, level, node_args, node_options)
+
+
+def _hub_endpoints(plan: Plan) -> tuple[str, ...]:
+    unix = f"unixsock-stream/{plan.socket}"
+    return (unix,) if plan.port is None else (unix, f"tcp/127.0.0.1:{plan.port}")
+
+
+def _open_hub(plan: Plan, endpoints: tuple[str, ...]) -> Any:
+    """The session's hub: a zenoh router on the run folder's unix socket (and --port)."""
+    from app.live.bus import BusConfig, open_session
+
+    path = plan.socket
+    if path.parent != plan.out.resolve():
+        path.parent.mkdir(mode=0o700)  # new, private: a name another user made is refused
+    path.unlink(missing_ok=True)  # a socket a killed session left behind
+    return open_session(BusConfig(mode="router", listen=endpoints))
+
+
+def _remove_hub_socket(plan: Plan) -> None:
+    path = plan.socket
+    with contextlib.suppress(OSError):
+        path.unlink()
+        if path.parent != plan.out.resolve():
+            path.parent.rmdir()
 
 
 def _non_default(args: argparse.Namespace, dest: str) -> bool:
@@ -627,7 +676,7 @@ def _config(args: argparse.Namespace, plan: Plan, serve: dict[str, Any] | None) 
         "command": ["empathic", *sys.argv[1:]] if sys.argv else [],
         "options": {k: _jsonable(v) for k, v in vars(args).items() if k != "run"},
         "seeds": {n: plan.node_options[n].get("seed") for n in plan.node_options},
-        "zenoh": {"listen": f"tcp/127.0.0.1:{plan.port}", "port": plan.port},
+        "zenoh": {"listen": list(_hub_endpoints(plan)), "port": plan.port},
         "nodes": {n: ["empathic", "node", n, *a] for n, a in plan.node_args.items()},
         "node_options": plan.node_options,
         "hypotheses": [f"h{i}: {h}" for i, h in enumerate(HYPOTHESES)],
@@ -689,7 +738,6 @@ def _wait_port(port: int, timeout: float, stop: _Stop) -> bool:
 
 
 def _online(args: argparse.Namespace) -> int:
-    from app.live.bus import BusConfig, open_session
     from app.live.protocol import Keys
     from app.live.recorder import SessionRecorder
     from app.live.supervisor import NodeFailed, NodeSpec, Supervisor
@@ -766,14 +814,15 @@ def _online(args: argparse.Namespace) -> int:
             plan.out, plan.session, level=plan.level, time_scale=args.time_scale, viz=viz, lsl=lsl
         )
         log = recorder.log.write
-        log(f"session {plan.session}: zenoh on tcp/127.0.0.1:{plan.port}, folder {plan.out}")
+        endpoints = _hub_endpoints(plan)
+        log(f"session {plan.session}: zenoh on {' '.join(endpoints)}, folder {plan.out}")
         if lsl is not None:
             _wait_lsl(args, lsl, log, stop)
         if serve is not None and serve["web"]:
             log(f"rerun web viewer: {serve['web']}")
             print(f"rerun web viewer: {serve['web']}", file=sys.stderr)
         sup = Supervisor(log=log, env=env)
-        zsession = open_session(BusConfig(listen=(f"tcp/127.0.0.1:{plan.port}",)))
+        zsession = _open_hub(plan, endpoints)
         declared.append(zsession.declare_subscriber(keys.all, recorder.on_sample))
         declared.append(
             zsession.liveliness().declare_subscriber(
@@ -781,17 +830,17 @@ def _online(args: argparse.Namespace) -> int:
             )
         )
         print(
-            f"session {plan.session}: zenoh on tcp/127.0.0.1:{plan.port}; saving in {plan.out}",
+            f"session {plan.session}: zenoh on {' '.join(endpoints)}; saving in {plan.out}",
             file=sys.stderr,
         )
         if args.source.kind == "external":
             print(
                 f"--source external: publish frames on {keys.frames} and the clock offset on"
-                f" {keys.offset} (docs/protocol.md), connecting to tcp/127.0.0.1:{plan.port}",
+                f" {keys.offset} (docs/protocol.md), connecting to {endpoints[-1]}",
                 file=sys.stderr,
             )
         code = _supervise(args, plan, sup, recorder, stop, NodeSpec, NodeFailed)
-        completed = code == EXIT_OK
+        completed = code in (EXIT_OK, EXIT_VERDICT)  # a verdict: recorded to its end
         if code == EXIT_OK and serve is not None and not stop():
             print(f"session over; the viewer stays at {serve['web']} until Ctrl-C", file=sys.stderr)
             while not stop():
@@ -809,6 +858,7 @@ def _online(args: argparse.Namespace) -> int:
             if zsession is not None:
                 with contextlib.suppress(Exception):
                     zsession.close()
+                _remove_hub_socket(plan)
             if recorder is not None:
                 recorder.close()
                 _print_summary(plan, recorder)
@@ -891,16 +941,23 @@ def _supervise(args, plan: Plan, sup, recorder, stop: _Stop, NodeSpec, NodeFaile
             time.sleep(0.05)
         # The game is done and sent End: the others exit by themselves.
         deadline = time.monotonic() + END_TIMEOUT
+        exits: dict[str, int] = {}
         while sup.running() and time.monotonic() < deadline:
             if stop():
                 raise _Interrupted
-            sup.poll(session_over=True)
+            exits.update(sup.poll(session_over=True))
             time.sleep(0.05)
         if sup.running():
             sup.log(
                 f"nodes still running {END_TIMEOUT:g} s after the end: " + ", ".join(sup.running())
             )
-        sup.poll(session_over=True)
+        exits.update(sup.poll(session_over=True))
+        if exits.get("agent") == EXIT_VERDICT:  # it ran to the end and learnt nothing: say why
+            said = [x for x in sup.children["agent"].tail if "taught nothing" in x]
+            why = said[-1].split("taught nothing: ", 1)[-1] if said else "see events.log"
+            sup.log(f"verdict: the session taught the agent nothing: {why}")
+            print(f"empathic: the session taught the agent nothing: {why}", file=sys.stderr)
+            return EXIT_VERDICT
         return EXIT_OK
     except NodeFailed as e:
         sup.log(f"error: {e}")

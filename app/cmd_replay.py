@@ -113,7 +113,7 @@ def register(commands: argparse._SubParsersAction) -> None:
         help="--realtime: X times the recorded pace",
     )
     add_bus_options(p)
-    p.set_defaults(run=run)
+    p.set_defaults(run=run, bus_role="reaction")  # --realtime stands in for the frame source
 
 
 def _split_store(source: str, session: int | None) -> tuple[Path, int] | None:

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
+TLS_LOOPBACK_ANY_PORT = "tls/127.0.0.1:0"
 IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
 """Endpoint protocols whose address is HOST:PORT (checked here, before zenoh sees them)."""
 
@@ -79,35 +80,85 @@ def check_listen_host(endpoint: str, option: str = "--listen") -> None:
     )
 
 
+ROLES = ("game", "reaction", "agent", "recorder", "hub")
+"""The roles of a session's processes: a node's certificate names its role (``--tls``)."""
+
+CONNECT_TIMEOUT_S = 10.0
+
+
 @dataclass(frozen=True)
 class BusConfig:
-    """Where a node's zenoh session listens and what it connects to."""
+    """Where a node's zenoh session listens, what it connects to and how it proves who it is.
 
-    mode: str = "peer"
-    listen: tuple[str, ...] = (LOOPBACK_ANY_PORT,)
+    ``mode`` "" picks the mode from the endpoints: a node that only connects is a zenoh
+    *client* - it reaches everyone through the node it connects to (the session's hub, a
+    router; a peer routes for its clients too) and listens nowhere; otherwise a *peer*, which
+    listens on 127.0.0.1 only unless ``listen`` says where. Peers that only connect to a
+    third would exchange nothing across machines (peers do not route for other peers), which
+    is why a connecting node is a client unless told otherwise.
+    """
+
+    mode: str = ""
+    listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
     multicast_scouting: bool = False
+    tls: str | None = None
+    """A keys folder (``empathic keys``): its ``ca.pem`` and this role's certificate and key."""
+    role: str = ""
+    zenoh_config: str | None = None
+    """A zenoh JSON5 config file read first; the fields above are set over it."""
+    guard_session: str | None = None
+    """The hub only: the session whose keys its access control guards (needs ``tls``)."""
+    connect_timeout: float = CONNECT_TIMEOUT_S
 
     def __post_init__(self) -> None:
-        if self.mode not in ("peer", "client", "router"):
+        if self.mode not in ("", "peer", "client", "router"):
             raise BusError(f"--mode: must be peer, client or router, got {self.mode!r}")
+        if not self.mode:
+            object.__setattr__(
+                self, "mode", "client" if self.connect and not self.listen else "peer"
+            )
+        if self.mode != "client" and not self.listen and not self.tls:
+            object.__setattr__(self, "listen", (LOOPBACK_ANY_PORT,))
         for e in self.listen:
             check_endpoint(e, "--listen")
         for e in self.connect:
             check_endpoint(e, "--connect")
         if self.mode == "client" and not self.connect:
             raise BusError("--mode client: a client only connects; give --connect ENDPOINT")
+        if self.mode == "client" and self.listen:
+            raise BusError("--listen: a client listens nowhere; use --mode peer or router")
+        if self.tls is not None:
+            if self.role not in ROLES:
+                raise BusError(f"--tls: no role for this process ({self.role!r})")
+            for option, endpoints in (("--listen", self.listen), ("--connect", self.connect)):
+                for e in endpoints:
+                    if not e.startswith("tls/"):
+                        raise BusError(f"{option} {e}: with --tls every endpoint is tls/HOST:PORT")
+        if self.guard_session is not None and self.tls is None:
+            raise BusError("--tls: access control keys on certificates: give --tls DIR")
+        if not self.connect_timeout > 0:
+            raise BusError(f"--connect-timeout: must be > 0 s, got {self.connect_timeout}")
 
     def to_zenoh(self) -> Any:
         import zenoh
 
-        config = zenoh.Config()
+        if self.zenoh_config is not None:
+            config = zenoh.Config.from_file(self.zenoh_config)
+        else:
+            config = zenoh.Config()
         config.insert_json5("mode", json.dumps(self.mode))
         config.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
         # A client never listens; a peer or router with no endpoint would listen everywhere.
         if self.mode != "client":
             config.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         config.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        if self.tls is not None:
+            from app.live import security
+
+            security.apply_tls(config, self.tls, self.role)
+            if self.guard_session is not None:
+                security.apply_access_control(config, self.guard_session)
         return config
 
     def to_args(self) -> list[str]:
@@ -117,51 +168,112 @@ class BusConfig:
             out += ["--listen", e]
         for e in self.connect:
             out += ["--connect", e]
+        if self.tls is not None:
+            out += ["--tls", self.tls]
+        if self.zenoh_config is not None:
+            out += ["--zenoh-config", self.zenoh_config]
+        if self.connect_timeout != CONNECT_TIMEOUT_S:
+            out += ["--connect-timeout", repr(self.connect_timeout)]
         return out
 
 
 def add_bus_options(p: argparse.ArgumentParser) -> None:
-    """``--mode``, ``--listen ENDPOINT``, ``--connect ENDPOINT`` (repeatable)."""
-    g = p.add_argument_group("network (zenoh)")
+    """``--mode``, ``--listen``/``--connect ENDPOINT`` (repeatable), ``--connect-timeout``,
+    ``--tls DIR`` and ``--zenoh-config FILE``."""
+    g = p.add_argument_group(
+        "network (zenoh)",
+        "By default a node that connects is a client of the node it connects to (the"
+        " session's hub) and listens nowhere; one that does not connect listens on"
+        " 127.0.0.1 only. Nothing listens beyond this machine unless --listen says so.",
+    )
     g.add_argument(
-        "--mode", choices=("peer", "client", "router"), default="peer", help="(default peer)"
+        "--mode",
+        choices=("peer", "client", "router"),
+        default="",
+        help="(default: client when only --connect is given, else peer)",
     )
     g.add_argument(
         "--listen",
         action="append",
         default=None,
         metavar="ENDPOINT",
-        help=f"listen here, e.g. tcp/192.168.1.5:7447 (default {LOOPBACK_ANY_PORT}: this"
-        " machine only); repeatable",
+        help=f"listen here, e.g. tcp/192.168.1.5:7447 (a peer's default {LOOPBACK_ANY_PORT}:"
+        " this machine only); repeatable",
     )
     g.add_argument(
         "--connect",
         action="append",
         default=None,
         metavar="ENDPOINT",
-        help="connect to another node's endpoint, e.g. tcp/192.168.1.5:7447; repeatable",
+        help="connect to the session's hub, e.g. tcp/192.168.1.5:7447; repeatable",
+    )
+    g.add_argument(
+        "--connect-timeout",
+        type=float,
+        default=CONNECT_TIMEOUT_S,
+        metavar="S",
+        help="give up (exit 2, naming the endpoint) when no --connect endpoint answers"
+        f" within S real seconds (default {CONNECT_TIMEOUT_S:g})",
+    )
+    g.add_argument(
+        "--tls",
+        default=None,
+        metavar="DIR",
+        help="mutual TLS: DIR holds ca.pem and this node's certificate and key, made by"
+        " 'empathic keys' (every endpoint is then tls/HOST:PORT)",
+    )
+    g.add_argument(
+        "--zenoh-config",
+        default=None,
+        metavar="FILE",
+        help="a zenoh JSON5 config file for anything else zenoh offers (the options above"
+        " are set over it)",
     )
 
 
 def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
     """The BusConfig of the bus options, checked before anything is written or opened: a
-    malformed endpoint, a client with nothing to connect to or a host this machine cannot
-    listen on is a CommandError naming the option (exit 2)."""
+    malformed endpoint, a client with nothing to connect to, a host this machine cannot
+    listen on or a keys folder without this role's certificate is a CommandError naming the
+    option or the file (exit 2). The role comes from the parser (``bus_role``)."""
     from app.errors import CommandError
 
+    role = getattr(args, "bus_role", "")
     try:
         config = BusConfig(
-            mode=args.mode,
-            listen=tuple(args.listen) if args.listen is not None else (LOOPBACK_ANY_PORT,),
+            mode=getattr(args, "mode", "") or "",
+            listen=tuple(args.listen or ()),
             connect=tuple(args.connect or ()),
+            tls=getattr(args, "tls", None),
+            role=role,
+            zenoh_config=getattr(args, "zenoh_config", None),
+            guard_session=args.session if role == "hub" and getattr(args, "tls", None) else None,
+            connect_timeout=getattr(args, "connect_timeout", CONNECT_TIMEOUT_S),
         )
         if config.mode != "client":
             for e in config.listen:
                 check_listen_host(e)
+        if config.zenoh_config is not None:
+            _check_zenoh_config_file(config.zenoh_config)
+        if config.tls is not None:
+            config.to_zenoh()  # the certificates are read (and checked) here, before any node opens
     except BusError as e:
         where, _, what = str(e).partition(": ")
         raise CommandError(where, what) from None
+    except ValueError as e:  # security.SecurityError: "<file>: <what>"
+        where, _, what = str(e).partition(": ")
+        raise CommandError(where, what or "unusable") from None
     return config
+
+
+def _check_zenoh_config_file(path: str) -> None:
+    import zenoh
+
+    try:
+        zenoh.Config.from_file(path)
+    except (zenoh.ZError, OSError, ValueError) as e:
+        what = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise BusError(f"{path}: not a zenoh config file ({what.split(' at /', 1)[0]})") from None
 
 
 def free_loopback_port() -> int:
@@ -172,19 +284,47 @@ def free_loopback_port() -> int:
 
 
 def open_session(config: BusConfig) -> Any:
-    """An open zenoh session for ``config`` (close it, or use it as a context manager)."""
+    """An open zenoh session for ``config`` (close it, or use it as a context manager).
+
+    A session that connects must reach one of its endpoints within ``connect_timeout`` real
+    seconds (a client's open fails at once while its router is not up: it is retried), or
+    this raises a CommandError naming the endpoints - a node that cannot reach its session
+    says so and exits instead of running alone."""
+    import time
+
     import zenoh
 
     from app.errors import CommandError
 
-    try:
-        return zenoh.open(config.to_zenoh())
-    except zenoh.ZError as e:
-        # zenoh's message ends in its source location: keep the first line, drop that
-        what = str(e).splitlines()[0] if str(e) else type(e).__name__
-        what = what.split(" at /", 1)[0].strip()
-        endpoints = " ".join((*config.listen, *config.connect)) or config.mode
-        raise CommandError(f"zenoh ({endpoints})", f"the session did not open: {what}") from None
+    endpoints = " ".join((*config.listen, *config.connect)) or config.mode
+    deadline = time.monotonic() + config.connect_timeout
+    while True:
+        try:
+            session = zenoh.open(config.to_zenoh())
+        except zenoh.ZError as e:
+            # zenoh's message ends in its source location: keep the first line, drop that
+            what = str(e).splitlines()[0] if str(e) else type(e).__name__
+            what = what.split(" at /", 1)[0].strip()
+            if config.mode == "client" and time.monotonic() < deadline:
+                time.sleep(0.1)
+                continue
+            if config.mode == "client":
+                what = f"no session answered within {config.connect_timeout:g} s ({what})"
+            where = f"zenoh ({endpoints})"
+            raise CommandError(where, f"the session did not open: {what}") from None
+        if config.mode == "client" or not config.connect:
+            return session
+        # A peer opens at once and connects in the background: wait until it met someone.
+        while time.monotonic() < deadline:
+            if list(session.info.peers_zid()) or list(session.info.routers_zid()):
+                return session
+            time.sleep(0.05)
+        with contextlib.suppress(Exception):
+            session.close()
+        raise CommandError(
+            f"zenoh ({' '.join(config.connect)})",
+            f"no session answered within {config.connect_timeout:g} s",
+        )
 
 
 LINGER_S = 0.3
