@@ -32,6 +32,13 @@ def refuse_non_regular(path: Path) -> None:
         raise FileExistsError(errno.EEXIST, f"{kind}; refusing to replace it", str(path))
 
 
+def current_umask() -> int:
+    """The process's umask (read by setting it and setting it back)."""
+    umask = os.umask(0o077)
+    os.umask(umask)
+    return umask
+
+
 def write_atomically(path: str | os.PathLike[str], data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file beside it, renamed over it once
     complete: a crash never leaves half a file, a failure leaves the old file and no temporary.
@@ -41,8 +48,10 @@ def write_atomically(path: str | os.PathLike[str], data: bytes) -> None:
     would replace the link, not write where it points."""
     target = Path(path)
     refuse_non_regular(target)
-    # mkstemp makes the file 0600: give it the mode a plain open() would (or the old file's).
-    mode = target.stat().st_mode & 0o777 if target.exists() else 0o644
+    # mkstemp makes the file 0600: give it the mode a plain open() would under this umask (or
+    # the old file's, never wider than the umask allows).
+    umask = current_umask()
+    mode = (target.stat().st_mode & 0o777 if target.exists() else 0o666) & ~umask
     fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:

@@ -24,6 +24,7 @@ from typing import Any
 from app.errors import CommandError
 from app.study.store import SCHEMA_VERSION, Store, StoreError
 from reaction.dataset import DatasetWriter
+from reaction.fileio import current_umask
 from reaction.timeline import (
     OBJECT_NAMES,
     REWARD_CLASSES,
@@ -227,9 +228,7 @@ def _staged(out: Path) -> Iterator[Path]:
     parent = out.absolute().parent
     parent.mkdir(parents=True, exist_ok=True)
     stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=parent))
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(stage, 0o777 & ~umask)  # as a plain mkdir would make it, not mkdtemp's 0700
+    os.chmod(stage, 0o777 & ~current_umask())  # as a plain mkdir would make it, not mkdtemp's 0700
     try:
         yield stage
         if out.is_dir() and not any(out.iterdir()):
