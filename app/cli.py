@@ -19,6 +19,7 @@ from app import (
     cmd_evaluate,
     cmd_face,
     cmd_features,
+    cmd_keys,
     cmd_online,
     cmd_replay,
     cmd_robotaxi,
@@ -71,6 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
     cmd_study.register(commands)
     cmd_replay.register(commands)
     cmd_collect.register(commands)
+    cmd_keys.register(commands)
     return parser
 
 

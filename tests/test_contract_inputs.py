@@ -232,6 +232,30 @@ def _default_model() -> str:
 
 COLLECT = ["collect", "--participant", "P01", "--store", "{out}/s.db", "--headless"]
 
+
+def _keys_dir(files: dict[str, bytes]) -> Make:
+    """A keys folder (0700) holding ``files``."""
+
+    def make(d: Path) -> Path:
+        p = d / "keys"
+        p.mkdir(mode=0o700)
+        for name, data in files.items():
+            (p / name).write_bytes(data)
+        return p
+
+    return make
+
+
+KEYS_DIRS: dict[str, Make] = {
+    "missing": _missing("keys"),
+    "a file": _write("keys", b"not a folder"),
+    "a FIFO": _fifo("keys"),
+    "open to others": _folder("keys"),
+    "no CA": _keys_dir({}),
+    "garbage CA": _keys_dir({"ca.key": GARBAGE, "ca.pem": GARBAGE}),
+    "truncated CA key": _keys_dir({"ca.key": b"-----BEGIN PRIVATE KEY-----\nMIGH", "ca.pem": b""}),
+}
+
 # (command line with "{}" where the hostile file goes, the table of hostile files)
 # Later slots on a line get valid inputs, so the hostile one is what the command meets.
 CASES: list[tuple[str, list[str], dict[str, Make]]] = [
@@ -315,6 +339,7 @@ CASES: list[tuple[str, list[str], dict[str, Make]]] = [
         ["node", "reaction", "--session", "s", "--source", "replay:{}"],
         CSV_FILES,
     ),
+    ("keys issue DIR", ["keys", "issue", "{}", "game"], KEYS_DIRS),
 ]
 
 PARAMS = [
@@ -359,7 +384,7 @@ def test_the_table_covers_every_sub_command_that_reads_a_file():
     from app.cli import build_parser
 
     parser = build_parser()
-    grouped = ("model", "robotaxi", "dataset", "node", "face")
+    grouped = ("model", "robotaxi", "dataset", "node", "face", "keys")
     reading = {" ".join(c[1][:2]) if c[1][0] in grouped else c[1][0] for c in CASES}
     names = set()
     for action in parser._subparsers._group_actions:  # argparse keeps sub-commands here
@@ -372,7 +397,7 @@ def test_the_table_covers_every_sub_command_that_reads_a_file():
             for subaction in sub._subparsers._group_actions:
                 names.update(f"{name} {n}" for n in subaction.choices)
     # commands that read no file of the user's
-    names -= {"model build-default"}
+    names -= {"model build-default", "keys init"}
     assert names - reading == set(), f"no hostile-input rows for {sorted(names - reading)}"
 
 

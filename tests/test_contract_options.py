@@ -29,6 +29,7 @@ GAME = ["node", "game", "--session", "s", "--headless"]
 REACTION = ["node", "reaction", "--session", "s"]
 AGENT = ["node", "agent", "--session", "s"]
 RECORDER = ["node", "recorder", "--session", "s", "--out", "{out}"]
+KEYS_ISSUE = ["keys", "issue", "{out}", "agent"]
 
 # name -> (the command, the bad option and its value). Every option that takes a number or a
 # session id has a row (the last test checks it), so a new option cannot skip its range.
@@ -145,6 +146,8 @@ CASES: dict[str, tuple[list[str], list[str]]] = {
     "node recorder --session a?b": (RECORDER, ["--session", "a?b"]),
     "node recorder --time-scale inf": (RECORDER, ["--time-scale", "inf"]),
     "node recorder --seed -1": (RECORDER, ["--seed", "-1"]),
+    "keys issue --days 0": (KEYS_ISSUE, ["--days", "0"]),
+    "keys issue --days 1e4": (KEYS_ISSUE, ["--days", "10000"]),
 }  # fmt: skip
 
 
@@ -209,7 +212,7 @@ def test_the_table_covers_every_ranged_option_of_every_sub_command():
     covered = set()
     for argv, bad in CASES.values():
         command = " ".join(w for w in argv[:2] if not w.startswith(("-", "{")))
-        if argv[0] not in ("robotaxi", "model", "face", "node"):
+        if argv[0] not in ("robotaxi", "model", "face", "node", "keys"):
             command = argv[0]
         covered.update(f"{command} {o}" for o in bad if o.startswith("--"))
     found = _ranged_options()
