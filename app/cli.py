@@ -35,6 +35,9 @@ from app.errors import (
     is_known_error,
 )
 
+PRIVATE_UMASK = 0o077
+"""The umask every command runs under: what it creates is readable by its user only."""
+
 
 class Parser(argparse.ArgumentParser):
     """argparse with the project's error line (usage errors exit 2, as argparse's do)."""
@@ -84,6 +87,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = [a for a in argv if a != "--debug"]
     parser = build_parser()
     args = parser.parse_args(argv)
+    # Everything a command writes - sessions, recordings, frames, videos, stores, exports,
+    # logs - is made from or beside participants' faces: the experimenter's alone (folders
+    # 0700, files 0600), whatever the shell's umask. Child processes (nodes, OpenFace) inherit
+    # it. Share an output on purpose, with chmod.
+    previous_umask = os.umask(PRIVATE_UMASK)
     try:
         return int(args.run(args) or 0)
     except KeyboardInterrupt:
@@ -106,6 +114,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             file=sys.stderr,
         )
         return EXIT_INTERNAL
+    finally:
+        os.umask(previous_umask)
 
 
 if __name__ == "__main__":

@@ -274,8 +274,14 @@ def test_an_open_session_listens_on_loopback_only():
 ONLINE = ["--headless", "--steps", "40", "--time-scale", "20"]
 
 
-def test_a_running_session_listens_on_loopback_only(tmp_path):
-    run = Online([*ONLINE, "--session", session_id("sockets")], tmp_path / "run")
+def test_a_session_with_port_listens_there_on_loopback_only(tmp_path):
+    # --port opens the hub to a program of one's own: one listener, 127.0.0.1:PORT, the
+    # hub's; the nodes stay clients on the unix socket and open no listener at all.
+    # (Without --port no TCP/UDP socket is opened: tests/test_privacy.py.)
+    port = free_port()
+    run = Online(
+        [*ONLINE, "--session", session_id("sockets"), "--port", str(port)], tmp_path / "run"
+    )
     try:
         seen: dict[int, list] = {}
         deadline = time.monotonic() + SESSION_TIMEOUT
@@ -287,8 +293,9 @@ def test_a_running_session_listens_on_loopback_only(tmp_path):
                     seen[pid] += [s for s in socks if s not in seen[pid]]
             time.sleep(0.1)
         assert run.wait() == 0, run.output()
-        zenoh_pids = [p for p, socks in seen.items() if any(s[2] == "0A" for s in socks)]
-        assert len(zenoh_pids) >= 2, f"expected the nodes' listening sockets, saw {seen}"
+        listening = {p: [s[1] for s in socks if s[2] == "0A"] for p, socks in seen.items()}
+        listening = {p: a for p, a in listening.items() if a}
+        assert listening == {run.process.pid: [f"127.0.0.1:{port}"]}, listening
         bad = {p: [s for s in socks if not is_loopback(s[1])] for p, socks in seen.items()}
         assert not any(bad.values()), f"bound beyond 127.0.0.1: {bad}"
         udp = {p: [s for s in socks if s[0].startswith("udp")] for p, socks in seen.items()}
@@ -328,15 +335,17 @@ def test_garbage_on_every_topic_is_dropped_and_counted(tmp_path):
         keys.step, keys.event, keys.end, keys.clock, keys.action, keys.prediction,
         keys.belief, keys.frames, keys.offset,
     ]  # fmt: skip
-    # we join the session's meeting point (its --port), as any node does
-    flood = open_session(BusConfig(connect=(f"tcp/127.0.0.1:{port}",)))
     run = None
+    flood = None
     stop = threading.Event()
     sent = [0]
     errors: list[BaseException] = []
 
     def flooder() -> None:
+        nonlocal flood
         try:
+            # we join the session's hub (its --port) as any node does, while it starts
+            flood = open_session(BusConfig(connect=(f"tcp/127.0.0.1:{port}",)))
             pubs = Publishers(flood)
             payloads = garbage_payloads()
             while not stop.is_set():
@@ -353,10 +362,10 @@ def test_garbage_on_every_topic_is_dropped_and_counted(tmp_path):
 
     thread = threading.Thread(target=flooder, daemon=True)
     try:
-        thread.start()
         out = tmp_path / "run"
         args = [*ONLINE, "--session", sid, "--port", str(port)]
         run = Online(args, out)
+        thread.start()
         code = run.wait()
         stop.set()
         thread.join(10)
@@ -378,7 +387,8 @@ def test_garbage_on_every_topic_is_dropped_and_counted(tmp_path):
         thread.join(10)
         if run is not None:
             run.close()
-        flood.close()
+        if flood is not None:
+            flood.close()
 
 
 def drop_count(line: str) -> int:
