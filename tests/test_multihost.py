@@ -61,12 +61,15 @@ class Hosts:
             self.close()
             raise
 
-    def lan(self, host: str) -> str:
+    def lan(self, host: str, proto: str = "tcp") -> str:
         """The hub's endpoint as seen from ``host`` (A reaches it on B's link)."""
-        return f"tcp/10.{self.net}.{2 if host == 'C' else 1}.1:{PORT}"
+        return f"{proto}/{self.hub_hosts()[host == 'C']}:{PORT}"
 
-    def hub_listen(self) -> list[str]:
-        return [f"tcp/10.{self.net}.1.1:{PORT}", f"tcp/10.{self.net}.2.1:{PORT}"]
+    def hub_hosts(self) -> list[str]:
+        return [f"10.{self.net}.1.1", f"10.{self.net}.2.1"]
+
+    def hub_listen(self, proto: str = "tcp") -> list[str]:
+        return [f"{proto}/{h}:{PORT}" for h in self.hub_hosts()]
 
     def start(self, host: str, node_args: list[str], log: Path) -> subprocess.Popen:
         cmd = ["ip", "netns", "exec", self.ns[host], PY, "-m", "app.cli", "node", *node_args]
@@ -144,27 +147,44 @@ def _one_machine(tmp_path: Path, seed: str) -> tuple[Path, dict[str, list[str]]]
     return out, {n: _strip_bus(a[3:]) for n, a in nodes.items()}
 
 
-def test_the_recipe_across_three_hosts_gives_the_one_machine_session(hosts, tmp_path):
+def _keys(folder: Path, hub_hosts: list[str]) -> None:
+    """The README's recipe: a CA, a certificate per role, the hub's naming its addresses."""
+    from app.cli import main
+
+    assert main(["keys", "init", str(folder)]) == 0
+    for role in ("game", "reaction", "agent", "recorder"):
+        assert main(["keys", "issue", str(folder), role]) == 0
+    assert main(["keys", "issue", str(folder), "hub", *[f"--host={h}" for h in hub_hosts]]) == 0
+
+
+@pytest.mark.parametrize("tls", [False, True], ids=["tcp", "mtls"])
+def test_the_recipe_across_three_hosts_gives_the_one_machine_session(hosts, tmp_path, tls):
     from app.live.recorder import reproducible_record
 
     one, node_args = _one_machine(tmp_path, "5")
     rec = tmp_path / "rec"
     logs = {n: tmp_path / f"{n}.log" for n in ("hub", "recorder", "reaction", "agent", "game")}
-    listen = [x for e in hosts.hub_listen() for x in ("--listen", e)]
+    proto, sec = "tcp", []
+    if tls:
+        _keys(tmp_path / "keys", hosts.hub_hosts())
+        proto, sec = "tls", ["--tls", str(tmp_path / "keys")]
+    listen = [x for e in hosts.hub_listen(proto) for x in ("--listen", e)]
     procs: dict[str, subprocess.Popen] = {}
     try:
-        procs["hub"] = hosts.start("A", ["hub", "--session", "lab1", *listen], logs["hub"])
+        procs["hub"] = hosts.start("A", ["hub", "--session", "lab1", *sec, *listen], logs["hub"])
         _wait(lambda: "hub: session lab1 on" in _read(logs["hub"]), 60, "the hub")
         procs["recorder"] = hosts.start(
             "A",
-            ["recorder", "--session", "lab1", "--time-scale", "50", "--connect", hosts.lan("A"),
-             "--out", str(rec)],
+            ["recorder", "--session", "lab1", "--time-scale", "50", *sec,
+             "--connect", hosts.lan("A", proto), "--out", str(rec)],
             logs["recorder"],
         )  # fmt: skip
         _wait(lambda: "up" in _read(rec / "events.log"), 60, "the recorder")
         for name, host in (("reaction", "B"), ("agent", "C"), ("game", "A")):
             procs[name] = hosts.start(
-                host, [name, *node_args[name], "--connect", hosts.lan(host)], logs[name]
+                host,
+                [name, *node_args[name], *sec, "--connect", hosts.lan(host, proto)],
+                logs[name],
             )
         for name in ("game", "agent", "reaction", "recorder"):
             assert procs[name].wait(timeout=120) == 0, f"{name}: {_read(logs[name])}"
