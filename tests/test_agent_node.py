@@ -71,6 +71,9 @@ def face_frames(t0: float, t1: float, rng: np.random.Generator) -> list[Frame]:
     return out
 
 
+SOURCE = 0  # the fake frame source's run id (the default of the Sync and Offset built here)
+
+
 class World:
     """The fake game and frame source: one zenoh session the agent connects to."""
 
@@ -79,7 +82,7 @@ class World:
         self.port = free_loopback_port()
         self.session = open_session(BusConfig(listen=(f"tcp/127.0.0.1:{self.port}",)))
         self.pubs = Publishers(self.session)
-        self.decoder = Decoder()
+        self.decoder = Decoder(session)
         self.actions: dict[int, Action] = {}
         self.predictions: list[Prediction] = []
         self.beliefs: list[BeliefState] = []
@@ -126,6 +129,12 @@ class World:
 
     def put(self, kind: str, payload: bytes) -> None:
         self.pubs.put(getattr(self.keys, kind), payload, express=kind == "step")
+
+    def send(self, kind: str, msg) -> None:
+        self.put(kind, encode(msg, self.keys.session))
+
+    def send_frames(self, frames, source: int = SOURCE) -> None:
+        self.put("frames", encode_frames(frames, self.keys.session, source))
 
     def wait_action(self, step: int) -> Action:
         with self.cond:
@@ -176,10 +185,10 @@ def play(world: World, steps: int, seed: int = 2, garbage_every: int = 0, gap=()
     rng = np.random.default_rng(seed)
     sent_garbage = {k: 0 for k in GARBAGE}
     events = []
-    world.put("offset", encode(Offset(OFFSET, 0.001, 0.0)))
-    world.put("step", encode(loop.start()))
+    world.send("offset", Offset(OFFSET, 0.001, 0.0))
+    world.send("step", loop.start())
     if lockstep:
-        world.put("sync", encode(Sync(0, OFFSET, 0)))
+        world.send("sync", Sync(0, OFFSET, 0))
     for k in range(1, steps + 1):
         action = world.wait_action(k)
         assert loop.offer(action, arrived=loop.deadline(k)) == "accepted"
@@ -195,24 +204,24 @@ def play(world: World, steps: int, seed: int = 2, garbage_every: int = 0, gap=()
         if not (gap and gap[0] <= k < gap[1]):
             frames = face_frames(loop.due(k - 1) + OFFSET, loop.due(k) + OFFSET, rng)
             for i in range(0, len(frames), 7):  # a few frames a message
-                world.put("frames", encode_frames(frames[i : i + 7]))
+                world.send_frames(frames[i : i + 7])
             sent_frames += len(frames)
         out = loop.advance(loop.due(k))
         if out.event is not None:
             events.append(out.event)  # not sent: the agent reads its events off the steps
-        world.put("step", encode(out.step))
+        world.send("step", out.step)
         if lockstep:
-            world.put("sync", encode(Sync(k, loop.due(k) + OFFSET, sent_frames)))
+            world.send("sync", Sync(k, loop.due(k) + OFFSET, sent_frames))
     world.wait_action(steps + 1)  # the last step is answered too
     event, end = loop.finish(loop.due(steps) + PERIOD)
     if event is not None:
         events.append(event)
     tail = face_frames(loop.due(steps) + OFFSET, loop.due(steps) + OFFSET + 3.0, rng)
     for i in range(0, len(tail), 7):
-        world.put("frames", encode_frames(tail[i : i + 7]))
-    world.put("end", encode(end))
+        world.send_frames(tail[i : i + 7])
+    world.send("end", end)
     if lockstep:
-        world.put("sync", encode(Sync(steps, loop.due(steps) + 3.0, sent_frames + len(tail), True)))
+        world.send("sync", Sync(steps, loop.due(steps) + 3.0, sent_frames + len(tail), True))
     return events, sent_garbage
 
 
@@ -290,7 +299,7 @@ def test_garbage_on_every_topic_is_counted_and_a_reaction_gap_is_logged(model):
         # a well-formed step that is not a state of the level: counted, not answered
         bad = GameLoop(load_level(LEVEL), steps=5, seed=0).start()
         bad = dataclasses.replace(bad, car=(0, 0))  # a wall
-        world.put("step", encode(bad))
+        world.send("step", bad)
         events, more = play(world, steps=30, garbage_every=5, gap=(10, 16))
         thread.join(TIMEOUT)
         assert not thread.is_alive() and result == [0], result
@@ -341,7 +350,7 @@ def test_sigterm_ends_the_node_cleanly(tmp_path):
     try:
         world.wait_agent()
         loop = GameLoop(load_level(LEVEL), steps=5, seed=0)
-        world.put("step", encode(loop.start()))
+        world.send("step", loop.start())
         world.wait_action(1)
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=10)
@@ -438,13 +447,13 @@ def lockstep_node(model):
 def test_a_lockstep_answer_waits_for_the_sync_and_its_frames(lockstep_node):
     world, node, _, _, _ = lockstep_node
     loop = GameLoop(load_level(LEVEL), steps=5, seed=0, lockstep=True)
-    world.put("offset", encode(Offset(OFFSET, 0.0, 0.0)))
-    world.put("step", encode(loop.start()))
+    world.send("offset", Offset(OFFSET, 0.0, 0.0))
+    world.send("step", loop.start())
     frames = face_frames(OFFSET - 1.0, OFFSET, np.random.default_rng(0))
-    world.put("frames", encode_frames(frames[:10]))
-    world.put("sync", encode(Sync(0, OFFSET, len(frames))))  # counts frames still to come
+    world.send_frames(frames[:10])
+    world.send("sync", Sync(0, OFFSET, len(frames)))  # counts frames still to come
     assert not world.wait_for(lambda: 1 in world.actions, timeout=0.5)
-    world.put("frames", encode_frames(frames[10:]))
+    world.send_frames(frames[10:])
     assert world.wait_action(1).step == 1  # now every frame the sync counts is in
     assert node.unsynced == 0
 
@@ -468,13 +477,13 @@ def test_a_lockstep_episode_gets_one_belief_per_decision(lockstep_node):
 def test_a_frame_source_that_sends_no_sync_is_waited_for_once(lockstep_node):
     world, node, log, _, _ = lockstep_node
     loop = GameLoop(load_level(LEVEL), steps=5, seed=0, lockstep=True)
-    world.put("step", encode(loop.start()))
+    world.send("step", loop.start())
     began = time.monotonic()
     world.wait_action(1)
     assert time.monotonic() - began >= 2.0  # the timeout
     assert node.unsynced == 1 and "no frame source sent a sync" in log.getvalue()
     loop.offer(world.actions[1], 0.0)
-    world.put("step", encode(loop.advance(0.75).step))
+    world.send("step", loop.advance(0.75).step)
     began = time.monotonic()
     world.wait_action(2)  # not waited for again
     assert time.monotonic() - began < 1.5
@@ -498,23 +507,23 @@ def test_an_end_that_overtakes_the_last_step_waits_for_it(lockstep_node):
     before (which would change its windows)."""
     world, node, _, thread, result = lockstep_node
     loop = GameLoop(load_level(LEVEL), steps=3, seed=0, lockstep=True)
-    world.put("offset", encode(Offset(OFFSET, 0.0, 0.0)))
-    world.put("step", encode(loop.start()))
-    world.put("sync", encode(Sync(0, OFFSET, 0)))
+    world.send("offset", Offset(OFFSET, 0.0, 0.0))
+    world.send("step", loop.start())
+    world.send("sync", Sync(0, OFFSET, 0))
     for k in (1, 2):
         loop.offer(world.wait_action(k), 0.0)
         out = loop.advance(loop.due(k))
-        world.put("step", encode(dataclasses.replace(out.step, object="passenger")))
-        world.put("sync", encode(Sync(k, loop.due(k) + OFFSET, 0)))
+        world.send("step", dataclasses.replace(out.step, object="passenger"))
+        world.send("sync", Sync(k, loop.due(k) + OFFSET, 0))
     loop.offer(world.wait_action(3), 0.0)
     last = dataclasses.replace(loop.advance(loop.due(3)).step, object="parked_car")
     _, end = loop.finish(loop.due(3) + PERIOD)
-    world.put("end", encode(end))  # first
+    world.send("end", end)  # first
     time.sleep(0.3)
     assert node.learner.counts["events"] == 1  # step 1's; the end is held, not taken
-    world.put("step", encode(last))
-    world.put("sync", encode(Sync(3, loop.due(3) + OFFSET, 0)))
-    world.put("sync", encode(Sync(3, loop.due(3) + OFFSET + 3.0, 0, final=True)))
+    world.send("step", last)
+    world.send("sync", Sync(3, loop.due(3) + OFFSET, 0))
+    world.send("sync", Sync(3, loop.due(3) + OFFSET + 3.0, 0, final=True))
     thread.join(TIMEOUT)
     assert result == [0] and world.wait_action(4).step == 4
     assert node.learner.counts["events"] == 3 and node.unsynced == 0

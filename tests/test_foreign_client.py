@@ -36,8 +36,9 @@ STEPS = 40
 FPS = 30.0
 TIMEOUT = 120.0  # real seconds, generous for a loaded 2-core machine
 
-# docs/protocol.md, "Frames": header <4sHH, records <d43f, in this order.
-HEADER = struct.Struct("<4sHH")
+# docs/protocol.md, "Frames": header <4sHHI64s (magic, version 3, count, our run id, the
+# session id NUL-padded), records <d43f, in this order.
+HEADER = struct.Struct("<4sHHI64s")
 RECORD = np.dtype([("t", "<f8"), ("x", "<f4", (43,))])
 _IDS = ("01", "02", "04", "05", "06", "07", "09", "10", "12", "14", "15", "17", "20", "23", "25")
 AU_R = tuple(f"AU{i}_r" for i in (*_IDS, "26", "45"))  # 17 intensities
@@ -112,19 +113,22 @@ class Face:
         return rows
 
 
-def frames_payload(rows: np.ndarray) -> bytes:
-    return HEADER.pack(b"EMPF", 2, len(rows)) + rows.tobytes()
+def frames_payload(sid: str, source: int, rows: np.ndarray) -> bytes:
+    return HEADER.pack(b"EMPF", 3, len(rows), source, sid.encode("ascii")) + rows.tobytes()
 
 
-def message(kind: str, **fields) -> bytes:
-    return json.dumps({"v": 2, "kind": kind, **fields}, allow_nan=False).encode()
+def message(sid: str, kind: str, **fields) -> bytes:
+    """A JSON message of session ``sid`` (every message names its session)."""
+    return json.dumps({"v": 3, "kind": kind, "session": sid, **fields}, allow_nan=False).encode()
 
 
 class FrameSource:
     """The foreign program: joins session ``sid`` and plays the participant."""
 
     def __init__(self, sid: str, port: int) -> None:
+        self.sid = sid
         self.key = lambda suffix: f"empathic/{sid}/{suffix}"
+        self.source = int.from_bytes(os.urandom(4), "little")  # our run id, drawn once
         config = zenoh.Config()
         config.insert_json5("mode", '"peer"')
         config.insert_json5("scouting/multicast/enabled", "false")
@@ -187,7 +191,8 @@ class FrameSource:
         if best is None:
             return False
         self.offset = best[0]
-        self.offset_pub.put(message("offset", offset=best[0], rtt=best[1], camera_t=best[2]))
+        self.offset_pub.put(message(self.sid, "offset", offset=best[0], rtt=best[1],
+                                    camera_t=best[2], source=self.source))  # fmt: skip
         return True
 
     def run(self, until: float) -> None:
@@ -206,7 +211,8 @@ class FrameSource:
             if next_frame <= now:  # every frame up to now, 30 per camera second
                 n = min(int((now - next_frame) * FPS) + 1, 1024)
                 times = next_frame + np.arange(n) / FPS
-                self.frames_pub.put(frames_payload(self.face.frames(times)))
+                rows = self.face.frames(times)
+                self.frames_pub.put(frames_payload(self.sid, self.source, rows))
                 self.frames_sent += n
                 next_frame = times[-1] + 1 / FPS
             time.sleep(0.01)
@@ -309,6 +315,7 @@ def test_a_foreign_frame_source_feeds_an_external_session(tmp_path):
 
         steps = [s["step"] for s in source.steps]
         assert max(steps) == STEPS, steps[-5:]
+        assert all(s["v"] == 3 and s["session"] == sid for s in source.steps + source.beliefs)
         events = [s for s in source.screens if s.get("reward")]
         assert events, "the episode had no reward event"
         # the steps say what was taken, the screens what it paid: never the agent's to read

@@ -76,7 +76,7 @@ def test_real_states_round_trip_through_step_messages(level_name):
     planner = PlannerAgent(level, level.rewards)
     for state in states:
         msg = step_from_state(state, game_t=state.t * 0.75, wall=1.0, lockstep=True)
-        back = decoder.decode("step", encode(msg))
+        back = decoder.decode("step", encode(msg, "s"))
         assert back == msg
         rebuilt = state_from_step(level, back)
         assert rebuilt.t == state.t
@@ -194,7 +194,8 @@ def test_events_end_when_the_next_step_starts_and_end_follows_the_last_step():
     assert screens[first] == Screen(first, steps[first].game_t, screens[first].reward,
                                     sum(s.reward for s in screens[: first + 1]))  # fmt: skip
     for msg in (steps[first], events[0]):
-        assert "reward" not in encode(msg).decode() and "earnings" not in encode(msg).decode()
+        text = encode(msg, "s").decode()
+        assert "reward" not in text and "earnings" not in text
     assert steps[-1].last and not any(s.last for s in steps[:-1])
     assert loop.done and sum(s.fallback for s in steps) == 0
     with pytest.raises(RuntimeError):
@@ -331,7 +332,7 @@ class EchoAgent:
         self.keys, self.answer, self.garbage_until = node.keys, answer, garbage_until
         self.delay = delay  # real seconds before each answer
         self.session = open_session(BusConfig(connect=(f"tcp/127.0.0.1:{node.port}",)))
-        self.decoder = Decoder()
+        self.decoder = Decoder(self.keys.session)
         self.steps: list[Step] = []
         self.screens: list[Screen] = []
         self.events: list[Event] = []
@@ -375,9 +376,9 @@ class EchoAgent:
             if self.answer:
                 a = (msg.step + 1) % 3
                 self.sent[msg.step + 1] = a
-                self.pub.put(encode(Action(msg.step + 1, a, 0, time.time())))
+                self.pub.put(encode(Action(msg.step + 1, a, 0, time.time()), self.keys.session))
             if msg.step <= self.garbage_until:
-                for g in garbage(msg.step):
+                for g in garbage(msg.step, self.keys.session):
                     self.pub.put(g)
                     self.garbage_sent += 1
         except BaseException as e:  # collected for the test to see
@@ -385,7 +386,11 @@ class EchoAgent:
 
     def query_clock(self) -> list[Clock]:
         replies = self.session.get(self.keys.clock, timeout=5.0)
-        return [Decoder().decode("clock", r.ok.payload.to_bytes()) for r in replies if r.ok]
+        return [
+            Decoder(self.keys.session).decode("clock", r.ok.payload.to_bytes())
+            for r in replies
+            if r.ok
+        ]
 
     def close(self) -> None:
         for s in self._subs:
@@ -396,10 +401,10 @@ class EchoAgent:
         self.session.close()
 
 
-def garbage(k: int) -> list[bytes]:
+def garbage(k: int, session: str) -> list[bytes]:
     """Payloads that are not valid actions: random bytes, another version, NaN, wrong types."""
-    good = {"v": 2, "kind": "action", "step": k + 1, "action": 1, "ranking": 0,
-            "decided_wall": 0.0}  # fmt: skip
+    good = {"v": 3, "kind": "action", "session": session, "step": k + 1, "action": 1,
+            "ranking": 0, "decided_wall": 0.0}  # fmt: skip
     return [
         np.random.default_rng(k).bytes(37),
         json.dumps({**good, "v": 1}).encode(),

@@ -61,7 +61,7 @@ def _store(path: Path, agent: dict | None = None) -> None:
              "anchors": "step", "seed": 0, "weight": 1.0, **(agent or {})}  # fmt: skip
     with Store.open(path) as store:
         store.add_participant("sim", consent_data=True, consent_video=False, meta={})
-        messages = [("end", encode(End(1, 1.0, "done")), 1.0)]
+        messages = [("end", encode(End(1, 1.0, "done"), "s1"), 1.0)]
         store_online_session(
             store, "sim", messages, {"agent": agent}, level="8x8-blank", seed=0, source="sim"
         )

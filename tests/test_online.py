@@ -212,12 +212,13 @@ def _screen(k: int, earnings: float = 0.0, reward: float = 0.0) -> Screen:
     return Screen(step=k, game_t=0.75 * k, reward=reward, earnings=earnings)
 
 
-def _belief(k: int, events: int, best: int) -> BeliefState:
+def _belief(k: int, events: int, best: int, seq: int | None = None) -> BeliefState:
     p = np.full(6, 0.1)
     p[best] = 0.5
     return BeliefState(
-        step=k, events=events, probs=tuple(p), entropy=1.5, map=best, ranking=best, tied=(best,)
-    )
+        step=k, events=events, probs=tuple(p), entropy=1.5, map=best, ranking=best, tied=(best,),
+        seq=k if seq is None else seq,
+    )  # fmt: skip
 
 
 def test_step_rows_use_the_last_belief_of_their_step_and_carry_one_forward():
@@ -575,9 +576,9 @@ def test_the_recorder_writes_rows_as_they_come_and_counts_garbage(tmp_path):
     rec = SessionRecorder(tmp_path, "unit", level=load_level("8x8-blank"), viz=None)
     try:
         for k in range(3):
-            rec.on_sample(_Sample(keys.screen, encode(_screen(k, earnings=float(k)))))
-            rec.on_sample(_Sample(keys.step, encode(_step(k))))
-            rec.on_sample(_Sample(keys.belief, encode(_belief(k, k, k))))
+            rec.on_sample(_Sample(keys.screen, encode(_screen(k, earnings=float(k)), "unit")))
+            rec.on_sample(_Sample(keys.step, encode(_step(k), "unit")))
+            rec.on_sample(_Sample(keys.belief, encode(_belief(k, k, k), "unit")))
         for key in (
             keys.step,
             keys.screen,
@@ -660,7 +661,7 @@ class _AgentWorld:
         self.port = free_loopback_port()
         self.session = open_session(BusConfig(listen=(f"tcp/127.0.0.1:{self.port}",)))
         self.pubs = Publishers(self.session)
-        self.decoder = Decoder()
+        self.decoder = Decoder(session)
         self.got: dict[str, list] = {"action": [], "prediction": [], "belief": []}
         self.cond = threading.Condition()
         self.subs = [
@@ -699,7 +700,7 @@ class _AgentWorld:
             if topic == "step":
                 screen = self.screens(json.loads(payload)["step"])
                 if screen is not None:
-                    self.pubs.put(self.keys.screen, encode(screen))
+                    self.pubs.put(self.keys.screen, encode(screen, self.keys.session))
             self.pubs.put(getattr(self.keys, topic), payload)
 
     def close(self) -> None:
@@ -738,8 +739,10 @@ def test_the_agent_acts_the_same_whatever_the_participants_side_says(tmp_path):
         reward = float(rng.choice([-5.0, -1.0, 0.0, 6.0]))
         return Screen(step=k, game_t=0.75 * k, reward=reward, earnings=float(rng.normal(0, 50)))
 
+    # the recorded payloads name their session: the new agent joins one of the same id (on a
+    # listener of its own), or it would drop them all as another session's
+    session = json.loads((out / "config.json").read_text())["session"]
     for name, screens in (("scrambled", scrambled), ("deleted", lambda k: None)):
-        session = f"truth-{name}-{os.getpid()}"
         world = _AgentWorld(session, screens)
         agent = subprocess.Popen(
             [PY, "-m", "app.cli", "node", "agent", "--session", session, "--seed", "2",
@@ -824,14 +827,14 @@ def test_late_updates_are_counted_in_the_summary_and_the_rrd(tmp_path):
     late = {3: (0, 0.0), 5: (2, 1.4), 9: (4, 2.9)}
     try:
         for k in range(12):
-            rec.on_sample(_Sample(keys.screen, encode(_screen(k))))
-            rec.on_sample(_Sample(keys.step, encode(_step(k))))
+            rec.on_sample(_Sample(keys.screen, encode(_screen(k), "late")))
+            rec.on_sample(_Sample(keys.step, encode(_step(k), "late")))
             if k in late:
                 steps, seconds = late[k]
                 p = Prediction(step=k, object="passenger", probs=(0.2, 0.3, 0.5), windows=4,
-                               late_steps=steps, late_s=seconds)  # fmt: skip
-                rec.on_sample(_Sample(keys.prediction, encode(p)))
-            rec.on_sample(_Sample(keys.belief, encode(_belief(k, k, 0))))
+                               late_steps=steps, late_s=seconds, seq=k)  # fmt: skip
+                rec.on_sample(_Sample(keys.prediction, encode(p, "late")))
+            rec.on_sample(_Sample(keys.belief, encode(_belief(k, k, 0), "late")))
     finally:
         rec.close(drain=0.2)
     s = rec.summary()

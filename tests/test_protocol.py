@@ -20,6 +20,16 @@ from app.live import protocol as P
 from reaction.schema import AU_C_COLUMNS, AU_R_COLUMNS, POSE_COLUMNS, Frame
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "protocol.md"
+SID = "lab1"  # the session of every payload here (the documented examples' too)
+
+
+def enc(msg: P.Message, session: str = SID) -> bytes:
+    return P.encode(msg, session)
+
+
+def enc_frames(frames: list[Frame], session: str = SID, source: int = 7) -> bytes:
+    return P.encode_frames(frames, session, source)
+
 
 # One valid message of every kind: the round trips start from these and the garbage table
 # breaks them one field at a time.
@@ -35,15 +45,15 @@ EXAMPLES: dict[str, P.Message] = {
     "end": P.End(steps=200, game_t=150.0, reason="done"),
     "clock": P.Clock(game_t=42.137),
     "action": P.Action(step=13, action=2, ranking=0, decided_wall=1735689609.262),
-    "offset": P.Offset(offset=-3.2104, rtt=0.0006, camera_t=38.93, lag=0.0),
-    "sync": P.Sync(step=12, camera_t=6.809, frames=204, final=False),
+    "offset": P.Offset(offset=-3.2104, rtt=0.0006, camera_t=38.93, lag=0.0, source=2718281828),
+    "sync": P.Sync(step=12, camera_t=6.809, frames=204, final=False, source=2718281828),
     "prediction": P.Prediction(
         step=12, object="passenger", probs=(0.08, 0.17, 0.75), windows=23,
-        dropped={"face_lost": 2}, late_steps=0, late_s=0.0, wall_latency_ms=3.4,
+        dropped={"face_lost": 2}, late_steps=0, late_s=0.0, wall_latency_ms=3.4, seq=4,
     ),
     "belief": P.BeliefState(
         step=12, events=3, probs=(0.52, 0.2, 0.1, 0.08, 0.06, 0.04), entropy=1.3918, map=0,
-        ranking=0, tied=(0,),
+        ranking=0, tied=(0,), seq=17,
     ),
 }  # fmt: skip
 JSON_KINDS = tuple(EXAMPLES)
@@ -67,9 +77,12 @@ def make_frames(n: int = 5, t0: float = 10.0, lost: tuple[int, ...] = (2,)) -> l
     return out
 
 
-def raw_frames(rows: list[tuple], magic=b"EMPF", version=2, count=None) -> bytes:
+def raw_frames(
+    rows: list[tuple], magic=b"EMPF", version=3, count=None, source=7, session=b"lab1"
+) -> bytes:
     """Frames packed by hand from the documented layout (not by the module's encoder)."""
-    head = struct.pack("<4sHH", magic, version, len(rows) if count is None else count)
+    n = len(rows) if count is None else count
+    head = struct.pack("<4sHHI64s", magic, version, n, source, session)
     return head + b"".join(struct.pack("<d43f", *r) for r in rows)
 
 
@@ -83,9 +96,9 @@ def good_row(t: float, success: float = 1.0) -> tuple:
 @pytest.mark.parametrize("kind", JSON_KINDS)
 def test_every_message_round_trips(kind):
     msg = EXAMPLES[kind]
-    payload = P.encode(msg)
+    payload = enc(msg)
     d = json.loads(payload)
-    assert d["v"] == P.VERSION == 2 and d["kind"] == kind
+    assert d["v"] == P.VERSION == 3 and d["kind"] == kind and d["session"] == SID
     dec = P.Decoder()
     assert dec.decode(kind, payload) == msg
     assert dec.received[kind] == 1 and dec.total_dropped() == 0
@@ -106,33 +119,34 @@ def test_optional_fields_and_null_probs_round_trip():
             tied=(0, 1, 2, 3, 4, 5),
         ),
     ):  # fmt: skip
-        assert dec.decode(msg.kind, P.encode(msg)) == msg
+        assert dec.decode(msg.kind, enc(msg)) == msg
     # the optional fields may be left out altogether
-    bare = {"v": 2, "kind": "prediction", "step": 3, "object": "passenger", "probs": None}
+    bare = {"v": 3, "kind": "prediction", "session": SID, "step": 3, "object": "passenger",
+            "probs": None, "seq": 1}  # fmt: skip
     got = dec.decode("prediction", json.dumps({**bare, "windows": 0}).encode())
-    assert got == P.Prediction(step=3, object="passenger", probs=None, windows=0)
-    step = json.loads(P.encode(EXAMPLES["step"]))
+    assert got == P.Prediction(step=3, object="passenger", probs=None, windows=0, seq=1)
+    step = json.loads(enc(EXAMPLES["step"]))
     del step["lockstep"]
     assert dec.decode("step", json.dumps(step).encode()).lockstep is False
     for kind, name in (("offset", "lag"), ("sync", "final")):
-        d = json.loads(P.encode(EXAMPLES[kind]))
+        d = json.loads(enc(EXAMPLES[kind]))
         del d[name]
         assert dec.decode(kind, json.dumps(d).encode()) == EXAMPLES[kind]
     # unknown fields are ignored (a compatible addition does not bump the version)
-    extra = json.loads(P.encode(EXAMPLES["event"]))
+    extra = json.loads(enc(EXAMPLES["event"]))
     extra["comment"] = "added by a newer sender"
     assert dec.decode("event", json.dumps(extra).encode()) == EXAMPLES["event"]
 
 
 def test_encode_never_puts_nan_on_the_wire():
     with pytest.raises(ValueError):
-        P.encode(P.Clock(game_t=float("nan")))
+        enc(P.Clock(game_t=float("nan")))
 
 
 def test_frames_round_trip_and_lost_faces_come_back_as_nan():
     frames = make_frames(7, lost=(0, 3))
-    payload = P.encode_frames(frames)
-    assert len(payload) == 8 + 180 * 7
+    payload = enc_frames(frames)
+    assert len(payload) == 76 + 180 * 7
     dec = P.Decoder()
     got = dec.decode("frames", payload)
     assert len(got) == 7 and dec.received["frames"] == 1
@@ -154,20 +168,20 @@ def test_lost_face_is_zeros_on_the_wire_even_if_the_frame_holds_nan():
         timestamp=1.0, success=False, pose=np.full(6, np.nan), au_r=np.full(17, np.nan),
         au_c=np.full(18, np.nan), confidence=float("nan"),
     )  # fmt: skip
-    payload = P.encode_frames([f])
-    t, *values = struct.unpack_from("<d43f", payload, 8)
+    payload = enc_frames([f])
+    t, *values = struct.unpack_from("<d43f", payload, 76)
     assert t == 1.0 and values == [0.0] * 43
 
 
 def test_frame_encoder_refuses_what_the_wire_cannot_carry():
     with pytest.raises(ValueError):
-        P.encode_frames([])
+        enc_frames([])
     with pytest.raises(ValueError):
-        P.encode_frames(make_frames(1) * (P.MAX_FRAMES_PER_MESSAGE + 1))
+        enc_frames(make_frames(1) * (P.MAX_FRAMES_PER_MESSAGE + 1))
     bad = make_frames(1, lost=())[0]
     bad.pose[0] = np.nan
     with pytest.raises(ValueError):
-        P.encode_frames([bad])
+        enc_frames([bad])
 
 
 def test_largest_frame_message_decodes():
@@ -183,7 +197,7 @@ def _json(d) -> bytes:
 
 
 def _base(kind: str) -> dict:
-    return json.loads(P.encode(EXAMPLES[kind]))
+    return json.loads(enc(EXAMPLES[kind]))
 
 
 def _with(kind: str, changes: dict) -> bytes:
@@ -206,7 +220,7 @@ def _literal(kind: str, name: str, text: str) -> bytes:
 
 
 def _deep(n: int = 100_000) -> bytes:
-    return b'{"v":2,"kind":"x","a":' + b"[" * n + b"]" * n + b"}"
+    return b'{"v":3,"kind":"x","a":' + b"[" * n + b"]" * n + b"}"
 
 
 NUMBER_FIELDS = {
@@ -245,17 +259,19 @@ OUT_OF_RANGE: dict[str, list[dict]] = {
     "action": [
         {"step": 0}, {"action": 3}, {"ranking": 6}, {"ranking": -1}, {"action": 1.0},
     ],
-    "offset": [{"rtt": -0.001}, {"lag": -0.5}],
-    "sync": [{"step": -1}, {"frames": -1}, {"frames": 2.5}, {"final": 0}],
+    "offset": [{"rtt": -0.001}, {"lag": -0.5}, {"source": -1}, {"source": 2**32},
+               {"source": 1.0}],
+    "sync": [{"step": -1}, {"frames": -1}, {"frames": 2.5}, {"final": 0}, {"source": 2**32}],
     "prediction": [
         {"step": 0}, {"probs": [0.5, 0.5]}, {"probs": [0.5, 0.6, 0.1]},
         {"probs": [-0.1, 0.6, 0.5]}, {"windows": -1}, {"dropped": {"x": 1.5}},
         {"dropped": [1]}, {"dropped": {"x": True}}, {"object": None}, {"late_steps": -1},
-        {"late_steps": 1.0}, {"late_s": -0.1},
+        {"late_steps": 1.0}, {"late_s": -0.1}, {"seq": -1}, {"seq": 2.0},
     ],
     "belief": [
         {"probs": [0.5, 0.5]}, {"probs": [0.2] * 6}, {"map": 6}, {"ranking": 6},
         {"tied": []}, {"tied": [0] * 7}, {"tied": [9]}, {"tied": 0}, {"events": -1},
+        {"seq": -1}, {"seq": True},
     ],
 }  # fmt: skip
 
@@ -265,21 +281,25 @@ def json_garbage(kind: str) -> list[tuple[str, bytes]]:
     cases = [
         ("random bytes", np.random.default_rng(0).bytes(200)),
         ("empty", b""),
-        ("not UTF-8", b'{"v":2,"kind":"' + kind.encode() + b'","x":"\xff\xfe"}'),
+        ("not UTF-8", b'{"v":3,"kind":"' + kind.encode() + b'","x":"\xff\xfe"}'),
         ("deep JSON", _deep()),
         ("JSON array", _json([_base(kind)])),
         ("JSON string", _json("hello")),
         ("JSON null", b"null"),
         ("too large", _with(kind, {"pad": "x" * (P.MAX_JSON_BYTES + 1)})),
         ("version 1", _with(kind, {"v": 1})),
-        ("version 3", _with(kind, {"v": 3})),
-        ("version as a string", _with(kind, {"v": "2"})),
+        ("version 2", _with(kind, {"v": 2})),
+        ("version 4", _with(kind, {"v": 4})),
+        ("version as a string", _with(kind, {"v": "3"})),
+        ("session not a key chunk", _with(kind, {"session": "lab1/x"})),
+        ("session empty", _with(kind, {"session": ""})),
+        ("session too long", _with(kind, {"session": "x" * 65})),
         ("no version", _without(kind, "v")),
         ("wrong kind", _with(kind, {"kind": other})),
         ("no kind", _without(kind, "kind")),
-        ("a whole other message", P.encode(EXAMPLES[other])),
-        ("trailing garbage", P.encode(EXAMPLES[kind]) + b"}"),
-        ("truncated", P.encode(EXAMPLES[kind])[:-3]),
+        ("a whole other message", enc(EXAMPLES[other])),
+        ("trailing garbage", enc(EXAMPLES[kind]) + b"}"),
+        ("truncated", enc(EXAMPLES[kind])[:-3]),
     ]
     for name in NUMBER_FIELDS[kind]:
         for text in ("NaN", "Infinity", "-Infinity", "1e999"):
@@ -308,17 +328,21 @@ def frame_garbage() -> list[tuple[str, bytes]]:
         return raw_frames([tuple(r) for r in bad])
 
     return [
-        ("random bytes", np.random.default_rng(1).bytes(8 + 180 * 3)),
+        ("random bytes", np.random.default_rng(1).bytes(76 + 180 * 3)),
         ("empty", b""),
         ("shorter than the header", good[:5]),
-        ("header only, count 0", struct.pack("<4sHH", b"EMPF", 2, 0)),
+        ("header only, count 0", struct.pack("<4sHHI64s", b"EMPF", 3, 0, 7, SID.encode())),
         ("count 0 with records", raw_frames(rows, count=0)),
         ("truncated record", good[:-1]),
         ("one byte too many", good + b"\0"),
         ("wrong magic", raw_frames(rows, magic=b"EMPX")),
-        ("JSON instead of frames", P.encode(EXAMPLES["offset"])),
+        ("JSON instead of frames", enc(EXAMPLES["offset"])),
         ("version 1", raw_frames(rows, version=1)),
-        ("version 3", raw_frames(rows, version=3)),
+        ("version 2", raw_frames(rows, version=2)),
+        ("version 4", raw_frames(rows, version=4)),
+        ("no session", raw_frames(rows, session=b"")),
+        ("session not a key chunk", raw_frames(rows, session=b"lab/1")),
+        ("session with a NUL inside", raw_frames(rows, session=b"lab\0x")),
         ("count says more", raw_frames(rows, count=4)),
         ("count says fewer", raw_frames(rows, count=2)),
         ("count above 1024", raw_frames([good_row(i / 30) for i in range(1025)])),
@@ -364,7 +388,7 @@ def test_decoder_counts_by_topic_and_reason_and_accepts_memoryview():
     for _ in range(3):
         dec.decode("event", b"")
     dec.decode("frames", b"xx")
-    assert dec.decode("clock", memoryview(P.encode(EXAMPLES["clock"]))) == EXAMPLES["clock"]
+    assert dec.decode("clock", memoryview(enc(EXAMPLES["clock"]))) == EXAMPLES["clock"]
     assert dec.total_dropped() == 4
     summary = dec.summary()
     assert sum(summary.values()) == 4 and all(
@@ -377,7 +401,7 @@ def test_mutated_payloads_never_raise(kind):
     """Byte flips, cuts and splices of valid payloads: the Decoder returns a message of the
     right type or None, and never raises."""
     rng = np.random.default_rng(abs(hash(kind)) % 2**32)
-    good = P.encode_frames(make_frames(4)) if kind == "frames" else P.encode(EXAMPLES[kind])
+    good = enc_frames(make_frames(4)) if kind == "frames" else enc(EXAMPLES[kind])
     dec = P.Decoder()
     n = 400
     for _ in range(n):
@@ -436,7 +460,7 @@ def test_every_documented_example_decodes():
         assert f"`{kind}`" in heading, f"the {kind} example sits under {heading!r}"
         msg = dec.decode(kind, payload.encode())
         assert msg is not None, f"documented {kind} example was dropped: {dec.summary()}"
-        assert P.encode(msg) == payload.encode(), "the doc shows the compact encoding"
+        assert enc(msg) == payload.encode(), "the doc shows the compact encoding"
     assert dec.total_dropped() == 0
 
 
@@ -457,9 +481,9 @@ def test_documented_keys_are_the_module_keys():
 
 def test_documented_binary_layout_is_the_module_layout():
     text = doc_text()
-    assert "`<4sHH`" in text and "`<d43f`" in text and "`EMPF`" in text
-    assert struct.calcsize("<4sHH") == 8 and struct.calcsize("<d43f") == 180
-    assert "8 + 180 x count" in text and f"1-{P.MAX_FRAMES_PER_MESSAGE}" in text
+    assert "`<4sHHI64s`" in text and "`<d43f`" in text and "`EMPF`" in text
+    assert struct.calcsize("<4sHHI64s") == 76 and struct.calcsize("<d43f") == 180
+    assert "76 + 180 x count" in text and f"1-{P.MAX_FRAMES_PER_MESSAGE}" in text
     assert P.FRAMES_MAGIC == b"EMPF" and P.N_VALUES == 43
     # the value names in the record table, in order, are the module's
     record = text[text.index("Record, `struct` format") :]

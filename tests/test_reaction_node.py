@@ -48,7 +48,7 @@ class FakeGame:
         self.scale = time_scale
         self.session = open_session(BusConfig(listen=(self.endpoint,)))
         self.start = time.monotonic()
-        self.decoder = Decoder()
+        self.decoder = Decoder(session_id)
         self.lock = threading.Lock()
         self.offsets: list[Any] = []
         self.frames: list[Any] = []
@@ -74,7 +74,7 @@ class FakeGame:
         return GAME_ORIGIN + (time.monotonic() - self.start) * self.scale
 
     def _on_query(self, query: Any) -> None:
-        query.reply(self.keys.clock, encode(Clock(game_t=self.now())))
+        query.reply(self.keys.clock, encode(Clock(game_t=self.now()), self.keys.session))
 
     def _collect(self, kind: str):
         def on(sample: Any) -> None:
@@ -123,12 +123,12 @@ class FakeGame:
         game_t = self.now() if game_t is None else game_t
         self.earnings += reward
         self.rewards[k] = reward
-        self.screen_pub.put(encode(Screen(k, game_t, reward, self.earnings)))
+        self.screen_pub.put(encode(Screen(k, game_t, reward, self.earnings), self.keys.session))
         s = Step(
             step=k, game_t=game_t, wall=time.time(), action=0, object=obj, fallback=False,
             car=car, heading=heading, objects=objects, last=False, lockstep=self.lockstep,
         )  # fmt: skip
-        self.step_pub.put(encode(s))
+        self.step_pub.put(encode(s, self.keys.session))
         self.steps.append(s)
         return s
 
@@ -139,7 +139,8 @@ class FakeGame:
 
     def end(self, steps: int, game_t: float | None = None) -> None:
         game_t = self.now() if game_t is None else game_t
-        self.end_pub.put(encode(End(steps=steps, game_t=game_t, reason="done")))
+        end = End(steps=steps, game_t=game_t, reason="done")
+        self.end_pub.put(encode(end, self.keys.session))
 
     def close(self) -> None:
         for d in (*self.declared, self.step_pub, self.screen_pub, self.end_pub):

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import itertools
 import math
 import queue
@@ -42,10 +43,10 @@ from typing import Any, TextIO
 import numpy as np
 
 from app.argtypes import float_in
-from app.errors import CommandError
+from app.errors import EXIT_VERDICT, CommandError
 from app.live.bus import LINGER_S, BusConfig, Publishers, bus_config_from_args, open_session
 from app.live.learner import POLICIES, OnlineLearner
-from app.live.protocol import BeliefState, Keys, Prediction, Step, Sync, encode
+from app.live.protocol import BeliefState, Keys, Prediction, Step, Sync, drops_line, encode
 from app.live.signals import install_stop_signals
 from belief import N_HYPOTHESES, PRIOR_KINDS, check_distribution, prior_probs
 from reaction.events import ANCHOR_RULES
@@ -56,6 +57,7 @@ SUBSCRIBED: tuple[str, ...] = ("step", "frames", "offset", "sync", "end")
 DEFAULT_END_GRACE = 3.0  # game seconds: the frames after the last step that its window needs
 DEFAULT_SYNC_TIMEOUT = 10.0  # real seconds a lockstep decision waits for the frame source
 DEFAULT_LIKELIHOOD_WEIGHT = 1.0
+NOT_A_STATE = "does not fit the level"
 _POLL_S = 0.1  # how often the worker looks at the stop flag while the queue is empty
 
 
@@ -247,7 +249,9 @@ class AgentNode:
         self.end_grace = float(end_grace)
         self.sync_timeout = float(sync_timeout)
         self.log = log if log is not None else sys.stderr
-        self.decoder = Decoder()
+        # a step that is no state of the level is refused before it takes its number: the
+        # real step of that number still counts
+        self.decoder = Decoder(keys.session, checks={"step": self._step_fits})
         self.sent: Counter[str] = Counter()
         self.step: int = 0  # the last step seen
         self.steps_seen = 0
@@ -266,7 +270,7 @@ class AgentNode:
         # lockstep: the step whose answer waits for the frame source, and since when
         self._waiting: tuple[Step, float] | None = None
         self._sync: Sync | None = None  # the frame source's newest sync
-        self._frames_in = 0  # frames received from the current frame source
+        self._frames_in: Counter[int] = Counter()  # frames received, by frame source run
         self._syncs_seen = False  # the frame source speaks lockstep
         self.unsynced = 0  # lockstep decisions taken without their sync
         self._no_syncs = False  # the frame source let a whole timeout pass without a sync
@@ -327,7 +331,29 @@ class AgentNode:
                 session.close()
             restore()
             print(self.summary(), file=self.log, flush=True)
+            print(drops_line(NAME, self.decoder.summary()), file=self.log, flush=True)
+        failed = self.verdict()
+        if failed is not None:
+            print(f"{NAME}: the session taught nothing: {failed}", file=self.log, flush=True)
+            return EXIT_VERDICT
         return 0
+
+    def verdict(self) -> str | None:
+        """Why a session that ran to its end taught the agent nothing (None: it learnt, or
+        it did not end). A session whose frames never reached the agent - a frame source on
+        another hub, a blocked port - runs to the end and looks like any other; this names it,
+        and the node exits 1."""
+        if self._ended is None:
+            return None
+        st = self.learner.stats()
+        if not sum(self._frames_in.values()):
+            return (
+                "no frame arrived (is the frame source connected to the same session and hub?"
+                f" {st['events']} events went unscored)"
+            )
+        if st["events"] and not st["usable"]:
+            return f"none of the {st['events']} reward events could be scored"
+        return None
 
     def _loop(self, pubs: Publishers) -> None:
         while not self._stop.is_set():
@@ -361,11 +387,9 @@ class AgentNode:
                     if self.step >= msg.steps:
                         self._take_end(pubs)
             elif kind == "sync":
-                if self._sync is not None and msg.frames < self._sync.frames:
-                    self._frames_in = 0  # a restarted frame source counts afresh
                 self._sync, self._syncs_seen = msg, True
             elif kind == "frames":
-                self._frames_in += len(msg)
+                self._frames_in[msg.source] += len(msg)  # a restarted source counts afresh
                 self._publish_predictions(pubs, self.learner.on_frames(msg))
             else:
                 self._publish_predictions(pubs, self.learner.on_offset(msg))
@@ -392,7 +416,8 @@ class AgentNode:
         return self.reaction_alive is not False and not self._no_syncs
 
     def _synced(self) -> bool:
-        return self._sync is not None and self._frames_in >= self._sync.frames
+        sync = self._sync
+        return sync is not None and self._frames_in[sync.source] >= sync.frames
 
     def _on_step(self, pubs: Publishers, msg: Any) -> None:
         self.step = max(self.step, msg.step)
@@ -437,15 +462,22 @@ class AgentNode:
             self.inputs("decide", b'{"step":%d}' % step.step)
         self._decide(pubs, step)
 
+    def _step_fits(self, step: Step) -> str | None:
+        error = self.learner.step_error(step)
+        if error is None:
+            return None
+        if not any(r == NOT_A_STATE for _, r in self.decoder.dropped):
+            print(f"{NAME}: {error} (is --level the game's?)", file=self.log, flush=True)
+        return NOT_A_STATE
+
     def _decide(self, pubs: Publishers, msg: Any) -> None:
         try:
             action = self.learner.decide(msg)
-        except ValueError as e:  # the game's StepStateError: not a state of our level
-            self.decoder.dropped[("step", "does not fit the level")] += 1
-            if self.decoder.dropped[("step", "does not fit the level")] == 1:
-                print(f"{NAME}: {e} (is --level the game's?)", file=self.log, flush=True)
+        except ValueError as e:  # the game's StepStateError (checked on decoding already)
+            self.decoder.drop("step", NOT_A_STATE)
+            print(f"{NAME}: {e} (is --level the game's?)", file=self.log, flush=True)
             return
-        pubs.put(self.keys.action, encode(action), express=True)
+        pubs.put(self.keys.action, encode(action, self.keys.session), express=True)
         self.sent["action"] += 1
         self._publish_belief(pubs)
 
@@ -458,12 +490,13 @@ class AgentNode:
             self._publish_belief(pubs)
 
     def _publish_prediction(self, pubs: Publishers, p: Prediction) -> None:
-        pubs.put(self.keys.prediction, encode(p))
+        p = dataclasses.replace(p, seq=self.sent["prediction"])  # receivers drop a stale seq
+        pubs.put(self.keys.prediction, encode(p, self.keys.session))
         self.sent["prediction"] += 1
 
     def _publish_belief(self, pubs: Publishers) -> BeliefState:
-        state = self.learner.snapshot(self.step)
-        pubs.put(self.keys.belief, encode(state))
+        state = dataclasses.replace(self.learner.snapshot(self.step), seq=self.sent["belief"])
+        pubs.put(self.keys.belief, encode(state, self.keys.session))
         self.sent["belief"] += 1
         return state
 

@@ -124,6 +124,9 @@ def state_from_step(level: Level, msg: Step) -> State:
 
 ACCEPTED, LATE, DUPLICATE, OTHER_STEP = "accepted", "late", "duplicate", "other step"
 FINAL = "final"
+# Why an action was refused, finer than its verdict: the drop reasons of ``agent/action``.
+TAKEN, AFTER_DEADLINE = "step already taken", "after its deadline"
+SECOND, NOT_DECIDED = "second action for its step", "not the step being decided"
 
 
 @dataclass(frozen=True)
@@ -182,6 +185,8 @@ class GameLoop:
         self.k = 0  # steps taken
         self.earnings = 0.0
         self.counts: Counter[str] = Counter()
+        self.refused: Counter[str] = Counter()  # refused actions by reason (TAKEN, ...)
+        self.last_refusal: str | None = None  # the reason of the last refused action
         self.started = False
         self.ended: End | None = None
         self.final_answered = False  # the agent answered the last step (see offer)
@@ -255,21 +260,30 @@ class GameLoop:
         deadline or for a step already taken), ``duplicate`` (a second one for the next step:
         the first stands) or ``other step`` (for a step after the next, or after the last
         step). The answer to the final ``Step`` is ``final``: nothing to apply, but a
-        lockstep episode ends only once the agent has given it (:attr:`final_answered`)."""
+        lockstep episode ends only once the agent has given it (:attr:`final_answered`).
+        :attr:`refused` counts the refused ones by reason: ``step already taken``, ``after its
+        deadline``, ``second action for its step`` (the final answer's too), ``not the step
+        being decided``; a refused action changes nothing."""
         nxt = self.k + 1
         if self.done and action.step == self.steps + 1 and not self.final_answered:
             self.final_answered = True
             return FINAL
         if action.step > nxt or action.step > self.steps:
             verdict = OTHER_STEP  # beyond the next step (or the episode): not ours to judge
-        elif action.step < nxt or arrived > self.deadline(nxt):
-            verdict = LATE
+            final_again = self.done and action.step == self.steps + 1
+            why = SECOND if final_again else NOT_DECIDED
+        elif action.step < nxt:
+            verdict, why = LATE, TAKEN
+        elif arrived > self.deadline(nxt):
+            verdict, why = LATE, AFTER_DEADLINE
         elif self._action is not None:
-            verdict = DUPLICATE
+            verdict, why = DUPLICATE, SECOND
         else:
             self._action = action
             return ACCEPTED
         self.counts[verdict] += 1
+        self.refused[why] += 1
+        self.last_refusal = why
         return verdict
 
     def advance(self, game_t: float, wall: float = 0.0) -> StepOutcome:

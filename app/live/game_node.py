@@ -34,6 +34,7 @@ import queue
 import sys
 import threading
 import time
+from collections import Counter
 from typing import Any
 
 from app.argtypes import POSITIVE_INT, float_in
@@ -41,7 +42,16 @@ from app.errors import EXIT_OK, CommandError
 from app.live.bus import LINGER_S, Publishers, bus_config_from_args, open_session
 from app.live.clock import SessionClock
 from app.live.game_loop import LATE, GameLoop
-from app.live.protocol import Clock, Decoder, End, Keys, Message, check_session_id, encode
+from app.live.protocol import (
+    Clock,
+    Decoder,
+    End,
+    Keys,
+    Message,
+    check_session_id,
+    drops_line,
+    encode,
+)
 from app.live.signals import install_stop_signals
 from app.timelines import PICKUP_PERIOD, STEP_PERIOD
 from robotaxi.level import builtin_levels, load_level
@@ -206,7 +216,7 @@ class _Node:
     def __init__(self, args: argparse.Namespace, loop: GameLoop, window: _Window | None):
         self.args, self.loop, self.window = args, loop, window
         self.keys = Keys(args.session)
-        self.decoder = Decoder()
+        self.decoder = Decoder(args.session)
         self.stop = threading.Event()
         self.clock: SessionClock | None = None  # set when the episode starts
         self.inbox: queue.Queue[tuple[bytes, float]] = queue.Queue(INBOX_SIZE)
@@ -231,7 +241,7 @@ class _Node:
         if clock is None:
             return  # no game time before the start: no reply, the asker tries again
         with contextlib.suppress(Exception):
-            query.reply(self.keys.clock, encode(Clock(game_t=clock.now())))
+            query.reply(self.keys.clock, encode(Clock(game_t=clock.now()), self.keys.session))
 
     # -- bus --
     def open(self) -> None:
@@ -263,7 +273,7 @@ class _Node:
 
     def put(self, key: str, msg: Message | None) -> None:
         if msg is not None and self.pubs is not None:
-            self.pubs.put(key, encode(msg), express=True)
+            self.pubs.put(key, encode(msg, self.keys.session), express=True)
 
     # -- waiting --
     def alive_nodes(self) -> set[str]:
@@ -405,6 +415,15 @@ class _Node:
         self.put(self.keys.end, end)
         return end
 
+    def drops(self) -> dict[str, int]:
+        """Every payload dropped, by topic and reason: the decoder's, the inbox's and the
+        actions the loop refused (their verdicts are in :meth:`summary` as well)."""
+        counts = Counter(self.decoder.summary())
+        counts.update({f"action: {why}": n for why, n in self.loop.refused.items()})
+        if self.overflow:
+            counts["action: inbox full"] = self.overflow
+        return dict(counts)
+
     def summary(self) -> str:
         c, loop = self.loop.counts, self.loop
         ignored = c["duplicate"] + c["other step"]
@@ -454,10 +473,7 @@ def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
             node._stopped()
     finally:
         try:
-            counts = node.decoder.summary()
-            if node.overflow:
-                counts["action: inbox full"] = node.overflow
-            print(f"game: dropped payloads {counts or 'none'}", file=sys.stderr, flush=True)
+            print(drops_line("game", node.drops()), file=sys.stderr, flush=True)
             print(node.summary(), flush=True)
         finally:
             node.close()

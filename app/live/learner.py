@@ -297,6 +297,14 @@ class OnlineLearner:
             return hypothesis_index(self.belief.sample(self._thompson_rng))
         return choose_ranking(self.belief, self._tie_rng, self._ranking)
 
+    def step_error(self, step: Step) -> str | None:
+        """Why ``step`` is not a state of this learner's level, or None if it is one."""
+        try:
+            self._state_from_step(self.level, step)
+        except ValueError as e:  # the game's StepStateError
+            return str(e)
+        return None
+
     def decide(self, step: Step) -> Action:
         """The action for step ``step.step + 1``, planned on the state the message describes
         with the ranking :meth:`next_ranking` picks. The same step asked again gets the same

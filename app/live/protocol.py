@@ -1,13 +1,16 @@
-"""The wire protocol of a live session: the key space and every payload's codec (version 2).
+"""The wire protocol of a live session: the key space and every payload's codec (version 3).
 
 This module is the only place that knows how keys are spelt and how payloads are laid out;
 ``docs/protocol.md`` documents the same for programs written in any language. Nodes import
 only :class:`Keys`, the message classes, :func:`encode` and :class:`Decoder`.
 
-Every payload is versioned and carries its own timestamps. Low-rate topics are UTF-8 JSON
-objects with ``"v": 2``; facial-feature frames are a small binary layout (``FRAMES_MAGIC``,
-little-endian). Decoding never raises: a payload that is not valid, has another version or
-holds a non-finite number is dropped and counted by :class:`Decoder`.
+Every payload is versioned, names its session and carries its own timestamps. Low-rate topics
+are UTF-8 JSON objects with ``"v": 3`` and ``"session"``; facial-feature frames are a small
+binary layout (``FRAMES_MAGIC``, little-endian) whose header names the session and the frame
+source's run. Decoding never raises: a payload that is not valid, has another version or
+holds a non-finite number is dropped and counted by :class:`Decoder`, and so is one of
+another session or one that is not news (:class:`Freshness`: a duplicated, reordered or
+replayed message).
 
 Clocks: the game node's clock (``game_t``, seconds since the episode's start, advancing at
 ``time_scale`` times real time) stamps steps and events; the camera's clock (``camera_t``)
@@ -31,7 +34,7 @@ import math
 import re
 import struct
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any, ClassVar
 
@@ -39,7 +42,7 @@ import numpy as np
 
 from reaction.schema import AU_C_COLUMNS, AU_R_COLUMNS, POSE_COLUMNS, Frame
 
-VERSION = 2
+VERSION = 3
 ROOT = "empathic"
 NODES: tuple[str, ...] = ("game", "reaction", "agent")
 _SESSION_RE = re.compile(r"[A-Za-z0-9_.-]{1,64}")
@@ -141,6 +144,24 @@ def _int(value: Any, name: str, lo: int = 0) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < lo:
         raise ProtocolError(f"{name} must be an integer >= {lo}, got {value!r}")
     return value
+
+
+MAX_SOURCE = 2**32 - 1  # a frame source's run id is a uint32 (it is in the frames header too)
+
+
+def _source(d: dict[str, Any], kind: str) -> int:
+    if "source" not in d:
+        raise ProtocolError(f"{kind}: missing ['source']")
+    source = _int(d["source"], "source")
+    if source > MAX_SOURCE:
+        raise ProtocolError(f"{kind}: source must be 0..{MAX_SOURCE}")
+    return source
+
+
+def _seq(d: dict[str, Any], kind: str) -> int:
+    if "seq" not in d:
+        raise ProtocolError(f"{kind}: missing ['seq']")
+    return _int(d["seq"], "seq")
 
 
 def _probs(value: Any, n: int, name: str) -> tuple[float, ...]:
@@ -347,13 +368,15 @@ class Offset(Message):
     ``c`` shows the participant at game time ``c - offset``. ``rtt``: the round trip of the
     clock query it came from (its error is at most half of it; 0 when the source follows the
     game clock exactly). ``lag``: how many seconds the source's frames trail its clock by
-    design (a simulated participant's reactions may start before their event)."""
+    design (a simulated participant's reactions may start before their event). ``source``:
+    the frame source's run id, as in its frames' header (a restarted source has a new one)."""
 
     kind: ClassVar[str] = "offset"
     offset: float
     rtt: float
     camera_t: float  # when it was measured, camera clock
     lag: float = 0.0
+    source: int = 0  # required on the wire; the default is for building one in code
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Offset:
@@ -361,20 +384,24 @@ class Offset(Message):
         rtt, lag = _finite(a["rtt"], "rtt"), _finite(a.get("lag", 0.0), "lag")
         if rtt < 0 or lag < 0:
             raise ProtocolError("offset: rtt and lag must be >= 0")
-        return cls(_finite(a["offset"], "offset"), rtt, _finite(a["camera_t"], "camera_t"), lag)
+        return cls(
+            _finite(a["offset"], "offset"), rtt, _finite(a["camera_t"], "camera_t"), lag,
+            _source(d, "offset"),
+        )  # fmt: skip
 
 
 @dataclass(frozen=True)
 class Sync(Message):
     """A lockstep frame source's answer to step ``step``: every frame it will ever send with
     ``camera_t`` <= ``camera_t`` has been sent, ``frames`` in all since it started. ``final``:
-    its last answer, after the game's end."""
+    its last answer, after the game's end. ``source``: the frame source's run id."""
 
     kind: ClassVar[str] = "sync"
     step: int
     camera_t: float
     frames: int
     final: bool = False
+    source: int = 0  # required on the wire; the default is for building one in code
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Sync:
@@ -384,7 +411,7 @@ class Sync(Message):
             raise ProtocolError("sync: final must be true or false")
         return cls(
             _int(a["step"], "step"), _finite(a["camera_t"], "camera_t"),
-            _int(a["frames"], "frames"), final,
+            _int(a["frames"], "frames"), final, _source(d, "sync"),
         )  # fmt: skip
 
 
@@ -393,7 +420,8 @@ class Prediction(Message):
     """The mapping's reading of one reward event: class probabilities (-5, -1, +6), or null
     when no window was usable (``dropped`` says why). ``late_steps``: decisions taken without
     it although its windows had closed (0 in a lockstep session); ``late_s``: by how much game
-    time. ``wall_latency_ms``: the agent's processing time, a wall-clock figure."""
+    time. ``wall_latency_ms``: the agent's processing time, a wall-clock figure. ``seq``: the
+    agent's count of predictions published before this one (receivers drop one not newer)."""
 
     kind: ClassVar[str] = "prediction"
     step: int
@@ -404,6 +432,7 @@ class Prediction(Message):
     late_steps: int = 0
     late_s: float = 0.0
     wall_latency_ms: float = 0.0  # from the last frame the event needed to the belief update
+    seq: int = 0  # required on the wire; numbered by the publisher
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Prediction:
@@ -422,7 +451,7 @@ class Prediction(Message):
             _int(a["step"], "step", 1), _object(a["object"], optional=False),  # type: ignore[arg-type]
             probs, _int(a["windows"], "windows"), dropped,  # type: ignore[arg-type]
             _int(a.get("late_steps", 0), "late_steps"), late_s,
-            _finite(a.get("wall_latency_ms", 0.0), "wall_latency_ms"),
+            _finite(a.get("wall_latency_ms", 0.0), "wall_latency_ms"), _seq(d, "prediction"),
         )  # fmt: skip
 
 
@@ -431,7 +460,8 @@ class BeliefState(Message):
     """The agent's posterior over ``belief.HYPOTHESES`` after step ``step`` (and ``events``
     updates). ``map``: the MAP hypothesis, ties broken uniformly at random (seeded);
     ``ranking``: the hypothesis it acts on next (the MAP, kept while tied; or a Thompson
-    sample). ``tied``: every hypothesis tied for the MAP."""
+    sample). ``tied``: every hypothesis tied for the MAP. ``seq``: the agent's count of beliefs
+    published before this one (``step`` and ``events`` may repeat: receivers go by ``seq``)."""
 
     kind: ClassVar[str] = "belief"
     step: int
@@ -441,6 +471,7 @@ class BeliefState(Message):
     map: int
     ranking: int
     tied: tuple[int, ...]
+    seq: int = 0  # required on the wire; numbered by the publisher
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> BeliefState:
@@ -454,7 +485,7 @@ class BeliefState(Message):
             raise ProtocolError("belief: hypothesis indices are 0..5")
         return cls(
             _int(a["step"], "step"), _int(a["events"], "events"), _probs(a["probs"], 6, "probs"),
-            _finite(a["entropy"], "entropy"), map_, ranking, tied_t,
+            _finite(a["entropy"], "entropy"), map_, ranking, tied_t, _seq(d, "belief"),
         )  # fmt: skip
 
 
@@ -463,15 +494,28 @@ MESSAGES: dict[str, type[Message]] = {
     for m in (Step, Screen, Event, End, Clock, Action, Offset, Sync, Prediction, BeliefState)
 }
 MAX_JSON_BYTES = 64 * 1024
+TOPICS: dict[str, str] = {
+    "step": "game/step", "screen": "screen/step", "event": "game/event", "end": "game/end",
+    "clock": "game/clock", "action": "agent/action", "prediction": "agent/prediction",
+    "belief": "agent/belief", "frames": "camera/frames", "offset": "camera/offset",
+    "sync": "camera/sync",
+}  # fmt: skip
+"""Each payload kind's key under ``empathic/<session>/`` (the session summary names drops by it)."""
+ANOTHER_SESSION = "another session"
+"""The drop reason of a message that names a session other than the receiver's."""
 
 
-def encode(message: Message) -> bytes:
-    """The payload of a JSON message (``allow_nan=False``: NaN never goes on the wire)."""
-    return json.dumps(message.to_dict(), allow_nan=False, separators=(",", ":")).encode()
+def encode(message: Message, session: str) -> bytes:
+    """The payload of a JSON message of session ``session`` (``allow_nan=False``: NaN never
+    goes on the wire)."""
+    d = message.to_dict()
+    d = {"v": d.pop("v"), "kind": d.pop("kind"), "session": check_session_id(session), **d}
+    return json.dumps(d, allow_nan=False, separators=(",", ":")).encode()
 
 
-def decode_json(payload: bytes, kind: str) -> Message:
-    """A JSON payload as the message ``kind``; raises :class:`ProtocolError`."""
+def decode_json(payload: bytes, kind: str, session: str | None = None) -> Message:
+    """A JSON payload as the message ``kind``; raises :class:`ProtocolError`. ``session``: the
+    receiver's session (None: any; the payload must still name one)."""
     if len(payload) > MAX_JSON_BYTES:
         raise ProtocolError(f"payload of {len(payload)} bytes (at most {MAX_JSON_BYTES})")
     try:
@@ -484,12 +528,20 @@ def decode_json(payload: bytes, kind: str) -> Message:
         raise ProtocolError(f"version {d.get('v')!r}, expected {VERSION}")
     if d.get("kind") != kind:
         raise ProtocolError(f"kind {d.get('kind')!r}, expected {kind!r}")
+    _check_session(d.get("session"), session)
     try:
         return MESSAGES[kind].from_dict(d)
     except ProtocolError:
         raise
     except (TypeError, ValueError, KeyError, IndexError) as e:
         raise ProtocolError(f"{kind}: {type(e).__name__}: {e}") from None
+
+
+def _check_session(named: Any, session: str | None) -> None:
+    if not isinstance(named, str) or not _SESSION_RE.fullmatch(named):
+        raise ProtocolError("session must be a session id")
+    if session is not None and named != session:
+        raise ProtocolError(ANOTHER_SESSION)
 
 
 def _refuse_constant(name: str) -> Any:
@@ -499,7 +551,8 @@ def _refuse_constant(name: str) -> Any:
 # --- frames (binary) -----------------------------------------------------------------------
 
 FRAMES_MAGIC = b"EMPF"
-_HEADER = struct.Struct("<4sHH")  # magic, version, number of frames
+SESSION_BYTES = 64  # the header's session field: the id in ASCII, NUL-padded
+_HEADER = struct.Struct(f"<4sHHI{SESSION_BYTES}s")  # magic, version, count, source, session
 N_VALUES = 2 + len(POSE_COLUMNS) + len(AU_R_COLUMNS) + len(AU_C_COLUMNS)  # 43
 _RECORD = struct.Struct(f"<d{N_VALUES}f")  # camera_t, then the float32 values
 MAX_FRAMES_PER_MESSAGE = 1024
@@ -508,12 +561,34 @@ FRAME_VALUE_NAMES: tuple[str, ...] = (
 )  # fmt: skip
 
 
-def encode_frames(frames: Sequence[Frame]) -> bytes:
-    """Frames -> one ``camera/frames`` payload. A lost face (``success`` False) is sent with
-    zeros for its values, which the receiver turns back into NaN: no NaN on the wire."""
+class FrameBatch(list):
+    """The frames of one ``camera/frames`` message (a list of :class:`Frame`), with its
+    header's ``source`` (the frame source's run id) and ``session``."""
+
+    def __init__(self, frames: Sequence[Frame], source: int, session: str) -> None:
+        super().__init__(frames)
+        self.source, self.session = source, session
+
+
+def new_source_id() -> int:
+    """A frame source's run id: drawn afresh by every run, so that a restarted source's
+    frames, syncs and offsets are told apart from its previous run's (never reproducible
+    data: nothing is computed from it)."""
+    import secrets
+
+    return secrets.randbits(32)
+
+
+def encode_frames(frames: Sequence[Frame], session: str, source: int) -> bytes:
+    """Frames -> one ``camera/frames`` payload of session ``session`` from the frame source
+    run ``source``. A lost face (``success`` False) is sent with zeros for its values, which the
+    receiver turns back into NaN: no NaN on the wire."""
     if not 0 < len(frames) <= MAX_FRAMES_PER_MESSAGE:
         raise ValueError(f"1..{MAX_FRAMES_PER_MESSAGE} frames per message, got {len(frames)}")
-    parts = [_HEADER.pack(FRAMES_MAGIC, VERSION, len(frames))]
+    if isinstance(source, bool) or not isinstance(source, int) or not 0 <= source <= MAX_SOURCE:
+        raise ValueError(f"source must be an integer 0..{MAX_SOURCE}, got {source!r}")
+    sid = check_session_id(session).encode("ascii")
+    parts = [_HEADER.pack(FRAMES_MAGIC, VERSION, len(frames), source, sid)]
     for f in frames:
         if f.success:
             values = np.concatenate([f.pose, f.au_r, f.au_c])
@@ -526,15 +601,20 @@ def encode_frames(frames: Sequence[Frame]) -> bytes:
     return b"".join(parts)
 
 
-def decode_frames(payload: bytes) -> list[Frame]:
-    """A ``camera/frames`` payload -> frames; raises :class:`ProtocolError`."""
+def decode_frames(payload: bytes, session: str | None = None) -> FrameBatch:
+    """A ``camera/frames`` payload -> its frames; raises :class:`ProtocolError`. ``session``:
+    the receiver's session (None: any; the header must still name one)."""
     if len(payload) < _HEADER.size:
         raise ProtocolError("frames: shorter than the header")
-    magic, version, n = _HEADER.unpack_from(payload)
+    magic, version, n, source, sid = _HEADER.unpack_from(payload)
     if magic != FRAMES_MAGIC:
         raise ProtocolError("frames: wrong magic")
     if version != VERSION:
         raise ProtocolError(f"frames: version {version}, expected {VERSION}")
+    name = sid.rstrip(b"\0")
+    if b"\0" in name or not name.isascii():
+        raise ProtocolError("session must be a session id")
+    _check_session(name.decode("ascii"), session)
     if not 0 < n <= MAX_FRAMES_PER_MESSAGE or len(payload) != _HEADER.size + n * _RECORD.size:
         raise ProtocolError("frames: length does not match the frame count")
     rows = np.frombuffer(
@@ -558,7 +638,91 @@ def decode_frames(payload: bytes) -> list[Frame]:
             timestamp=float(t[i]), success=ok, pose=vals[2:p].copy(), au_r=vals[p:r].copy(),
             au_c=vals[r:].copy(), confidence=float(x[i, 1]),
         ))  # fmt: skip
-    return out
+    return FrameBatch(out, source, name.decode("ascii"))
+
+
+# --- freshness: duplicated, reordered and replayed messages -------------------------------
+
+REPEATED = "repeated"
+"""Drop reason: the same as the newest message accepted (a duplicate, or a replay of it)."""
+GOES_BACK = "goes back"
+"""Drop reason: older than the newest message accepted (reordered, or replayed)."""
+MAX_SOURCES = 64  # frame source runs remembered per topic (a restart is a new run)
+
+
+class Freshness:
+    """Which decoded messages are news to one receiver; pure logic, one per receiver.
+
+    ``admit(kind, msg)`` returns None for news (and remembers it as the newest) or the reason
+    it is not. Each topic has an order, and a message must come after the newest one accepted:
+
+    - ``step``, ``screen``, ``event``: the step number increases (an event's id is its step);
+    - ``belief``, ``prediction``: ``seq`` increases (the agent numbers what it publishes);
+    - ``end``: only the first;
+    - per frame source run (``source``): ``frames`` batches follow each other in camera time
+      (a batch's first frame after the previous batch's last); ``sync`` ``(step, final)``
+      increases, and neither its ``camera_t`` nor its ``frames`` goes back; ``offset``'s
+      ``camera_t`` does not go back (the same offset again is a re-publication, accepted).
+
+    ``agent/action`` is judged by the game against the step being decided
+    (:meth:`app.live.game_loop.GameLoop.offer`), and ``clock`` replies answer one query each.
+    A message that skips ahead is accepted: only authentication stops a peer that forges one.
+    """
+
+    def __init__(self) -> None:
+        self._last: dict[str, Any] = {}  # kind -> the newest accepted message's order key
+        self._runs: dict[str, dict[int, Any]] = {"frames": {}, "sync": {}, "offset": {}}
+
+    def admit(self, kind: str, msg: Any) -> str | None:
+        if kind in ("step", "screen", "event"):
+            return self._in_order(kind, msg.step)
+        if kind in ("belief", "prediction"):
+            return self._in_order(kind, msg.seq)
+        if kind == "end":
+            return self._in_order(kind, 0)
+        if kind in self._runs:
+            runs = self._runs[kind]
+            last = runs.get(msg.source)
+            why = None if last is None else _CHECKS[kind](msg, last)
+            if why is None:
+                runs.pop(msg.source, None)  # the newest run last: the oldest is forgotten first
+                # frames are kept as their span of camera time, the JSON messages whole
+                kept = (msg[0].timestamp, msg[-1].timestamp) if kind == "frames" else msg
+                runs[msg.source] = kept
+                if len(runs) > MAX_SOURCES:
+                    del runs[next(iter(runs))]
+            return why
+        return None
+
+    def _in_order(self, kind: str, key: int) -> str | None:
+        last = self._last.get(kind)
+        if last is not None and key <= last:
+            return REPEATED if key == last else GOES_BACK
+        self._last[kind] = key
+        return None
+
+
+def _frames_after(batch: FrameBatch, last: tuple[float, float]) -> str | None:
+    if (batch[0].timestamp, batch[-1].timestamp) == last:
+        return REPEATED
+    return GOES_BACK if batch[0].timestamp <= last[1] else None
+
+
+def _sync_after(sync: Sync, last: Sync) -> str | None:
+    if (sync.step, sync.final) == (last.step, last.final):
+        return REPEATED
+    if (sync.step, sync.final) < (last.step, last.final) or sync.camera_t < last.camera_t:
+        return GOES_BACK
+    return GOES_BACK if sync.frames < last.frames else None
+
+
+def _offset_after(offset: Offset, last: Offset) -> str | None:
+    if offset.camera_t > last.camera_t or offset == last:
+        return None
+    return GOES_BACK  # measured before the newest, or another value stamped at its time
+
+
+_CHECKS: dict[str, Any] = {"frames": _frames_after, "sync": _sync_after, "offset": _offset_after}
 
 
 # --- decoding with counts ------------------------------------------------------------------
@@ -567,26 +731,55 @@ def decode_frames(payload: bytes) -> list[Frame]:
 class Decoder:
     """Decodes payloads by topic and counts what it drops, by topic and reason; never raises.
 
-    ``decode("event", payload)`` -> the message or None. ``dropped`` is a Counter of
-    ``(topic, reason)``; ``received`` counts accepted payloads per topic.
+    ``session``: the receiver's session: a payload naming another one is dropped (reason
+    :data:`ANOTHER_SESSION`; None accepts any, e.g. for reading a recording back). ``checks``:
+    the receiver's own test of a kind's messages (the message -> why it is refused, or None),
+    applied before freshness, so that a refused message takes no number. ``fresh``: also drop
+    what is not news to this receiver (:class:`Freshness`). ``decode("event",
+    payload)`` -> the message or None. ``dropped`` is a Counter of ``(topic, reason)``, where a
+    receiver also counts what it refuses itself (:meth:`drop`); ``received`` counts accepted
+    payloads per topic.
     """
 
-    def __init__(self) -> None:
+    def __init__(
+        self,
+        session: str | None = None,
+        *,
+        checks: dict[str, Callable[[Any], str | None]] | None = None,
+        fresh: bool = True,
+    ) -> None:
+        self.session = None if session is None else check_session_id(session)
+        self.checks = dict(checks or {})
+        self.freshness = Freshness() if fresh else None
         self.dropped: Counter[tuple[str, str]] = Counter()
         self.received: Counter[str] = Counter()
 
     def decode(self, kind: str, payload: bytes | bytearray | memoryview) -> Any:
         try:
             data = bytes(payload)
-            message = decode_frames(data) if kind == "frames" else decode_json(data, kind)
+            if kind == "frames":
+                message = decode_frames(data, self.session)
+            else:
+                message = decode_json(data, kind, self.session)
+            check = self.checks.get(kind)
+            refused = None if check is None else check(message)
+            if refused is None and self.freshness is not None:
+                refused = self.freshness.admit(kind, message)
         except ProtocolError as e:
-            self.dropped[(kind, _reason(e))] += 1
+            self.drop(kind, _reason(e))
             return None
         except Exception as e:  # a decoder bug must not take a node down: count it
-            self.dropped[(kind, f"decoder error {type(e).__name__}")] += 1
+            self.drop(kind, f"decoder error {type(e).__name__}")
+            return None
+        if refused is not None:
+            self.drop(kind, refused)
             return None
         self.received[kind] += 1
         return message
+
+    def drop(self, kind: str, reason: str, n: int = 1) -> None:
+        """Count ``n`` payloads of ``kind`` dropped for ``reason`` (a few words)."""
+        self.dropped[(kind, reason)] += n
 
     def total_dropped(self) -> int:
         return sum(self.dropped.values())
@@ -598,3 +791,43 @@ class Decoder:
 def _reason(e: ProtocolError) -> str:
     text = str(e)
     return text if len(text) <= 80 else text[:77] + "..."
+
+
+# --- drop counts in the session summary ----------------------------------------------------
+
+_DROPS_LINE = re.compile(r"([A-Za-z0-9_.-]+): dropped payloads (\{.*\}|none)\s*$")
+
+
+def drops_line(node: str, counts: dict[str, int]) -> str:
+    """The line a node prints on exit with its drop counts (``Decoder.summary()`` and its own),
+    which the session summary adds up (:func:`parse_drops_line`)."""
+    body = json.dumps(dict(sorted(counts.items()))) if counts else "none"
+    return f"{node}: dropped payloads {body}"
+
+
+def parse_drops_line(line: str) -> tuple[str, dict[str, int]] | None:
+    """``(node, counts)`` of a :func:`drops_line` (anywhere at the end of ``line``), or None."""
+    m = _DROPS_LINE.search(line)
+    if m is None:
+        return None
+    if m.group(2) == "none":
+        return m.group(1), {}
+    try:
+        counts = json.loads(m.group(2))
+    except ValueError:
+        return None
+    if not isinstance(counts, dict) or not all(
+        isinstance(k, str) and isinstance(v, int) and not isinstance(v, bool)
+        for k, v in counts.items()
+    ):
+        return None
+    return m.group(1), counts
+
+
+def by_topic(counts: dict[str, int]) -> dict[str, int]:
+    """Drop counts keyed ``"kind: reason"`` rekeyed by the kind's key, ``"agent/action: ..."``."""
+    out: Counter[str] = Counter()
+    for key, n in counts.items():
+        kind, sep, reason = key.partition(": ")
+        out[f"{TOPICS[kind]}: {reason}" if sep and kind in TOPICS else key] += n
+    return dict(sorted(out.items()))

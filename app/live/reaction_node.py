@@ -56,8 +56,10 @@ from app.live.protocol import (
     Screen,
     Step,
     Sync,
+    drops_line,
     encode,
     encode_frames,
+    new_source_id,
 )
 from app.live.signals import install_stop_signals
 from app.timelines import NearMisses
@@ -183,7 +185,8 @@ class _Node:
         self.args, self.source = args, source
         self.lag = source.lead if args.lag is None else float(args.lag)
         self.keys = Keys(args.session)
-        self.decoder = Decoder()
+        self.decoder = Decoder(args.session)
+        self.run_id = new_source_id()  # names this run in its frames, syncs and offsets
         self.stop = threading.Event()
         self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue(INBOX_SIZE)
         self.overflow = 0  # written by zenoh's callback threads only
@@ -282,9 +285,13 @@ class _Node:
     def publish_offset(self) -> None:
         off = self.offset
         assert off is not None
-        self.put(self.keys.offset, encode(Offset(off.offset, off.rtt, off.local_t, self.lag)), True)
+        offset = Offset(off.offset, off.rtt, off.local_t, self.lag, self.run_id)
+        self.put(self.keys.offset, self.encode(offset), True)
 
     # -- steps, stimuli and frames --
+    def encode(self, msg: Any) -> bytes:
+        return encode(msg, self.keys.session)
+
     def put(self, key: str, payload: bytes, express: bool = False) -> None:
         if self.pubs is not None:
             self.pubs.put(key, payload, express=express)
@@ -304,7 +311,7 @@ class _Node:
             elif isinstance(msg, Screen):
                 if msg.step > self.last_step:
                     self.screens[msg.step] = msg
-            elif isinstance(msg, Step) and msg.step > max(self.last_step, *self._queued()):
+            elif isinstance(msg, Step):  # newer than every step before it (the Decoder's rule)
                 if self.lockstep is None:
                     self._begin(msg)
                 elif msg.lockstep and not self.lockstep and not self._told_realtime:
@@ -315,9 +322,6 @@ class _Node:
                     )
                 self.steps.append(msg)
         self.show_steps()
-
-    def _queued(self) -> list[int]:
-        return [s.step for s in self.steps] or [-1]
 
     def _begin(self, first: Step) -> None:
         """The first step says how the session runs."""
@@ -369,7 +373,8 @@ class _Node:
                 self.offset = OffsetEstimate(offset, 0.0, step.game_t + offset)
                 self.publish_offset()
             self.publish_until(step.game_t + offset - self.lag)
-            self.put(self.keys.sync, encode(Sync(step.step, self.synced_t, self.frames_sent)))
+            sync = Sync(step.step, self.synced_t, self.frames_sent, source=self.run_id)
+            self.put(self.keys.sync, self.encode(sync))
 
     def stimulate_near_misses(self, misses: list[tuple[int, str]]) -> None:
         """The near misses of one step (the detector knows them a step late), shown at that
@@ -392,7 +397,7 @@ class _Node:
         frames: list[Frame] = self.source.frames_until(camera_t)
         for i in range(0, len(frames), MAX_FRAMES_PER_MESSAGE):
             batch = frames[i : i + MAX_FRAMES_PER_MESSAGE]
-            self.put(self.keys.frames, encode_frames(batch))
+            self.put(self.keys.frames, encode_frames(batch, self.keys.session, self.run_id))
             self.frames_sent += len(batch)
             self.messages_sent += 1
         self.synced_t = max(self.synced_t, camera_t)
@@ -404,8 +409,8 @@ class _Node:
         end_t = self.ended.game_t + self.offset.offset + self.args.end_tail
         self.publish_until(end_t)
         if self.lockstep:
-            sync = Sync(self.last_step, self.synced_t, self.frames_sent, final=True)
-            self.put(self.keys.sync, encode(sync))
+            sync = Sync(self.last_step, self.synced_t, self.frames_sent, True, self.run_id)
+            self.put(self.keys.sync, self.encode(sync))
         _log(f"session ended ({self.ended.reason}) after {self.ended.steps} steps")
 
     def loop(self) -> None:
@@ -452,6 +457,13 @@ class _Node:
             else:
                 self.publish_until(now - self.lag)
             self.stop.wait(tick)
+
+    def drops(self) -> dict[str, int]:
+        """Every payload dropped, by topic and reason (the decoder's and the inbox's)."""
+        counts = self.decoder.summary()
+        if self.overflow:
+            counts["inbox full"] = self.overflow
+        return counts
 
     def summary(self) -> str:
         off = self.offset
@@ -515,6 +527,7 @@ def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
         finally:
             try:
                 print(node.summary(), file=sys.stderr, flush=True)
+                print(drops_line("reaction", node.drops()), file=sys.stderr, flush=True)
             finally:
                 node.close()
                 restore()

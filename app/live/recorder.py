@@ -18,7 +18,8 @@ crash loses nothing already recorded:
 - ``belief.csv``: every ``BeliefState``, as received;
 - ``events.log``: the session's events (node starts, exits, restarts, liveliness gaps,
   drops) and every line the nodes write, one line each, stamped with the wall time and the
-  last step seen;
+  last step seen; its last line adds up every payload the session dropped, by topic and
+  reason (the recorder's own and those the nodes' exit lines report, :func:`session_drops`);
 - ``session.rrd``: the rerun recording (:mod:`app.live.viz`), the same per-step values.
 
 A row of ``steps.csv`` is final once the agent has published a belief for a later step (its
@@ -46,6 +47,7 @@ import numpy as np
 
 from app.live.protocol import (
     FRAME_VALUE_NAMES,
+    TOPICS,
     BeliefState,
     Decoder,
     End,
@@ -55,6 +57,8 @@ from app.live.protocol import (
     Prediction,
     Screen,
     Step,
+    by_topic,
+    parse_drops_line,
 )
 from belief import HYPOTHESES, Hypothesis, kendall_tau
 
@@ -255,18 +259,21 @@ class EventLog:
             self._f.close()
 
 
-_KINDS = {
-    "game/step": "step",
-    "screen/step": "screen",
-    "camera/sync": "sync",
-    "game/event": "event",
-    "game/end": "end",
-    "agent/action": "action",
-    "agent/prediction": "prediction",
-    "agent/belief": "belief",
-    "camera/frames": "frames",
-    "camera/offset": "offset",
-}
+_KINDS = {topic: kind for kind, topic in TOPICS.items() if kind != "clock"}  # a query, no sample
+
+SESSION_DROPS = "session drops by topic and reason:"
+"""How the last line of events.log starts (then the counts, as JSON)."""
+
+
+def session_drops(recorder: dict[str, int], nodes: dict[str, dict[str, int]]) -> dict[str, int]:
+    """Every drop of a session by ``"topic: reason"``: the recorder's counts and each node's
+    (``"kind: reason"`` keys, as their exit lines give them). A message that several
+    receivers dropped counts once for each."""
+    total: dict[str, int] = dict(by_topic(recorder))
+    for counts in nodes.values():
+        for key, n in by_topic(counts).items():
+            total[key] = total.get(key, 0) + n
+    return dict(sorted(total.items()))
 
 
 class SessionRecorder:
@@ -294,7 +301,8 @@ class SessionRecorder:
         self.time_scale = float(time_scale)
         self.viz = viz
         self.lsl = lsl  # an app.study.lsl.LslMirror (--lsl): fed every decoded message
-        self.decoder = Decoder()
+        self.decoder = Decoder(session)
+        self.node_drops: dict[str, dict[str, int]] = {}  # node -> its exit line's counts
         self.table = StepTable(None if level is None else true_hypothesis(level.rewards))
         self.out.mkdir(parents=True, exist_ok=True)
         self.log = EventLog(
@@ -371,6 +379,7 @@ class SessionRecorder:
 
     def _handle(self, what: str, a: Any, b: Any, wall: float) -> None:
         if what == "text":
+            self._node_drops_of(a)
             if self.viz is not None:
                 self.viz.log_text(max(self.last_step, 0), wall, a)
             return
@@ -407,6 +416,17 @@ class SessionRecorder:
             self.ended.set()
         if self.lsl is not None:
             self.lsl.on_message(kind, msg, wall)
+
+    def _node_drops_of(self, line: str) -> None:
+        """A node's exit line with its drop counts (``protocol.drops_line``), once per run: a
+        restarted node's runs add up."""
+        found = parse_drops_line(line)
+        if found is None or not line.startswith(f"[{found[0]}]"):  # only what a node wrote
+            return
+        node, counts = found
+        mine = self.node_drops.setdefault(node, {})
+        for key, n in counts.items():
+            mine[key] = mine.get(key, 0) + n
 
     def _alive(self, node: str, up: bool, wall: float) -> None:
         if not up:
@@ -523,6 +543,8 @@ class SessionRecorder:
         for e in self._errors:
             self.log.write(f"recorder error: {e}")
         self._write_rows(self.table.close())
+        drops = session_drops(self.decoder.summary(), self.node_drops)
+        self.log.write(f"{SESSION_DROPS} {json.dumps(drops) if drops else 'none'}")
         for f in (self._steps_f, self._belief_f, self._pred_f):
             with contextlib.suppress(Exception):
                 f.close()
@@ -546,6 +568,12 @@ class SessionRecorder:
             "late_max_s": max((s for _, s in self.late), default=0.0),
             "fallbacks": self.fallbacks,
             "dropped": self.decoder.total_dropped(),
+            # every drop of the session, by topic and reason, and by the node that dropped it
+            "drops": session_drops(self.decoder.summary(), self.node_drops),
+            "drops_by_node": {
+                "recorder": by_topic(self.decoder.summary()),
+                **{n: by_topic(c) for n, c in sorted(self.node_drops.items())},
+            },
         }
 
 

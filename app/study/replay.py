@@ -883,9 +883,17 @@ def publish_realtime(
     ``batch`` camera seconds (docs/protocol.md). Returns the frames published. ``stop``: a
     callable that ends it early when true."""
     from app.live.bus import Publishers, open_session
-    from app.live.protocol import MAX_FRAMES_PER_MESSAGE, Keys, Offset, encode, encode_frames
+    from app.live.protocol import (
+        MAX_FRAMES_PER_MESSAGE,
+        Keys,
+        Offset,
+        encode,
+        encode_frames,
+        new_source_id,
+    )
 
     keys = Keys(session)
+    run_id = new_source_id()  # this replay is a frame source run of its own
     all_frames = list(frames.frames())
     if not all_frames:
         return 0
@@ -906,7 +914,8 @@ def publish_realtime(
                 break
             now = first + (time.monotonic() - start) * time_scale  # camera clock replayed
             if now >= next_offset:
-                pubs.put(keys.offset, encode(Offset(offset, 0.0, now)), express=True)
+                msg = Offset(offset, 0.0, now, source=run_id)
+                pubs.put(keys.offset, encode(msg, session), express=True)
                 next_offset = now + 1.0
             j = i
             while (
@@ -916,7 +925,7 @@ def publish_realtime(
             ):
                 j += 1
             if j > i:
-                pubs.put(keys.frames, encode_frames(all_frames[i:j]))
+                pubs.put(keys.frames, encode_frames(all_frames[i:j], session, run_id))
                 sent += j - i
                 i = j
             else:
