@@ -990,9 +990,14 @@ def _print_summary(plan: Plan, recorder: Any) -> None:
             f", {s['late']} updates late (by up to {s['late_max_steps']} steps,"
             f" {s['late_max_s']:.2f} s game time)"
         )
+    drops = s.get("drops") or {}
+    dropped = ""
+    if drops:  # forged, stale or broken messages the nodes refused (docs/protocol.md)
+        dropped = f", {sum(drops.values())} messages dropped (by reason in events.log)"
     print(
         f"session {plan.session}: {s['steps']} steps{earned}{ranking}{tau},"
-        f" {s['predictions']} predictions{late}, {s['fallbacks']} fallbacks; saved in {plan.out}"
+        f" {s['predictions']} predictions{late}, {s['fallbacks']} fallbacks{dropped};"
+        f" saved in {plan.out}"
     )
 
 

@@ -505,7 +505,7 @@ def test_an_end_that_overtakes_the_last_step_waits_for_it(lockstep_node):
     """Two keys, either order: the end published after the last step may arrive first. The
     agent still answers that step, and the step's event ends at the end, not at the step
     before (which would change its windows)."""
-    world, node, _, thread, result = lockstep_node
+    world, node, log, thread, result = lockstep_node
     loop = GameLoop(load_level(LEVEL), steps=3, seed=0, lockstep=True)
     world.send("offset", Offset(OFFSET, 0.0, 0.0))
     world.send("step", loop.start())
@@ -525,7 +525,9 @@ def test_an_end_that_overtakes_the_last_step_waits_for_it(lockstep_node):
     world.send("sync", Sync(3, loop.due(3) + OFFSET, 0))
     world.send("sync", Sync(3, loop.due(3) + OFFSET + 3.0, 0, final=True))
     thread.join(TIMEOUT)
-    assert result == [0] and world.wait_action(4).step == 4
+    # no frame was sent: the session ran to its end and taught nothing, which the node says
+    assert result == [1] and "taught nothing: no frame arrived" in log.getvalue()
+    assert world.wait_action(4).step == 4
     assert node.learner.counts["events"] == 3 and node.unsynced == 0
     with world.cond:
         preds = {p.step: p for p in world.predictions}

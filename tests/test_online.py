@@ -396,7 +396,9 @@ def test_a_headless_session_ends_and_its_rrd_equals_its_steps_csv(tmp_path):
         ):
             assert (out / name).is_file(), name
         config = json.loads((out / "config.json").read_text())
-        assert config["session"] == "session" and config["zenoh"]["port"] > 0
+        assert config["session"] == "session" and config["zenoh"]["port"] is None
+        (hub,) = config["zenoh"]["listen"]  # a unix socket: no TCP port
+        assert hub.startswith("unixsock-stream/") and hub.endswith("/zenoh.sock"), hub
         assert set(config["nodes"]) == {"game", "reaction", "agent"}
         rows = _rows(out / "steps.csv")
         assert list(rows[0]) == list(STEPS_COLUMNS)
