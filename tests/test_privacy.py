@@ -169,3 +169,53 @@ def test_a_default_session_opens_no_tcp_or_udp_socket(tmp_path):
     assert seen_procs >= 4, "the session and its three nodes were looked at"
     assert str(out.resolve() / "zenoh.sock") in unix_paths, unix_paths  # they met there
     assert inet == {}, f"TCP/UDP sockets of the session: {inet}"
+
+
+def _listening(inodes: set[int]) -> list[str]:
+    """The local addresses of the listening TCP sockets among ``inodes``."""
+    out = []
+    for table in ("tcp", "tcp6"):
+        with contextlib.suppress(OSError):
+            for line in Path(f"/proc/net/{table}").read_text().splitlines()[1:]:
+                f = line.split()
+                if f[3] == "0A" and int(f[9]) in inodes:
+                    host, port = f[1].split(":")
+                    out.append(f"{table}:{host}:{int(port, 16)}")
+    return out
+
+
+LOOPBACK_HEX = ("0100007F", "00000000000000000000000001000000")  # 127.0.0.1 and ::1
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads Linux's /proc")
+def test_the_served_rerun_viewer_listens_on_loopback_only(tmp_path):
+    out = tmp_path / "s"
+    log = tmp_path / "online.log"
+    with open(log, "w") as sink:
+        proc = subprocess.Popen(
+            [PY, "-m", "app.cli", "online", "--headless", "--serve", "--steps", "20",
+             "--time-scale", "50", "--out", str(out)],
+            cwd=ROOT, env={**os.environ, "PYTHONUNBUFFERED": "1"}, stdout=sink,
+            stderr=subprocess.STDOUT, start_new_session=True,
+        )  # fmt: skip
+    pids: set[int] = set()
+    try:
+        deadline = time.monotonic() + 120
+        while "the viewer stays at" not in log.read_text():
+            assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
+            time.sleep(0.2)
+        pids = _children(proc.pid)
+        listening = _listening(set().union(*map(_socket_inodes, pids)))
+        assert len(listening) >= 2, listening  # the viewer's gRPC and web ports
+        assert all(a.split(":")[1] in LOOPBACK_HEX for a in listening), listening
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGINT)
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=10)
+        for pid in pids - {proc.pid}:  # the viewer, had it outlived the session
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
