@@ -19,6 +19,7 @@ from app import (
     cmd_evaluate,
     cmd_face,
     cmd_features,
+    cmd_forget,
     cmd_keys,
     cmd_online,
     cmd_replay,
@@ -73,6 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     cmd_evaluate.register(commands)
     cmd_online.register(commands)
     cmd_study.register(commands)
+    cmd_forget.register(commands)
     cmd_replay.register(commands)
     cmd_collect.register(commands)
     cmd_keys.register(commands)

@@ -272,6 +272,7 @@ CASES: list[tuple[str, list[str], dict[str, Make]]] = [
     ("collect --records", [*COLLECT, "--recorded", "0", "--records", "{}"], RECORD_FILES),
     ("payout --store", ["payout", "P01", "--store", "{}"], STORE_FILES),
     ("export STORE", ["export", "{}", "{out}"], STORE_FILES),
+    ("forget --store", ["forget", "P01", "--store", "{}", "--yes"], STORE_FILES),
     ("replay STORE", ["replay", "{}", "--session", "1", "--out", "{out}"], STORE_FILES),
     ("replay DATASET", ["replay", "{}", "--out", "{out}"], DATASETS),
     ("replay CSV", ["replay", "{}", "--timeline", "{csv}", "--out", "{out}"], CSV_FILES),

@@ -26,6 +26,7 @@ import sqlite3
 import threading
 import time
 from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -227,6 +228,7 @@ class Store:
         self._open_episodes: dict[int, bool] = {}  # id -> finished, a cache for add_*
         self._closed = False
         self._tidy = False  # remove the -wal/-shm a read-only open made, at close
+        self.readonly = False  # opened with mode=ro (set by open)
         self._stop = threading.Event()
         self._flusher = threading.Thread(target=self._flush_loop, name="store-flush", daemon=True)
         self._flusher.start()
@@ -313,6 +315,7 @@ class Store:
             raise StoreError(f"{p}: the store is corrupt or unreadable ({e})") from None
         store = cls(p, conn)
         store._tidy = tidy
+        store.readonly = readonly
         return store
 
     def close(self) -> None:
@@ -934,6 +937,293 @@ class Store:
                 (pid,),
             ).fetchall()
         return sum(round(_ledger_row(self.path, r)["amount"] * 100) for r in rows) / 100
+
+    # --- forgetting a participant ----------------------------------------------------------------
+
+    def videos_folder(self, pid: str) -> Path:
+        """``<store>.videos/<pid>``: where the participant's raw videos are kept (may not exist)."""
+        return self.path.with_name(self.path.name + ".videos") / check_pid(pid, self.path)
+
+    def forget_plan(self, pid: str) -> ForgetPlan:
+        """What :meth:`forget` would delete of ``pid`` (read only: works on a read-only store)."""
+        check_pid(pid, self.path)
+        with self._sql() as c:
+            self._flush_locked()
+            return self._forget_plan(c, pid)
+
+    def forget(self, pid: str) -> ForgetPlan:
+        """Delete everything of participant ``pid``: every row that refers to them directly or
+        through their sessions and episodes (the tables are found from the schema, see
+        :func:`participant_tables`), in one transaction - the append-only ledger's guard
+        triggers are lifted for it and restored in the same transaction - then their files in
+        :meth:`videos_folder`; then the freed pages are scrubbed (``secure_delete``, a WAL
+        checkpoint, ``VACUUM`` with its copy in memory, a checkpoint that truncates the WAL),
+        so the deleted bytes are gone from the store's files. Returns what was deleted.
+
+        A file the store refers to outside the participant's video folder is never deleted
+        (a damaged store must not make us delete anything else): it is listed in ``outside``.
+        Raises StoreError on a read-only store, and when another connection keeps the WAL from
+        being truncated (the rows are deleted then, but their bytes may linger until it closes).
+        """
+        check_pid(pid, self.path)
+        if self.readonly:
+            raise StoreError(f"{self.path}: the store was opened read-only; nothing is deleted")
+        with self._sql() as c:
+            self._flush_locked()
+            c.execute("PRAGMA secure_delete = ON")  # freed cells are zeroed as they are freed
+            c.execute("BEGIN IMMEDIATE")
+            try:
+                plan = self._forget_plan(c, pid)
+                order = list(plan.rows)
+                guards = c.execute(
+                    "SELECT name, tbl_name, sql FROM sqlite_master WHERE type = 'trigger'"
+                ).fetchall()
+                guards = [g for g in guards if g[1] in plan.rows and _on_delete(g[2])]
+                for name, _, _ in guards:
+                    c.execute(f"DROP TRIGGER {_quote(name)}")
+                where = _forget_predicates(c, self.path)
+                for table in order:
+                    c.execute(f"DELETE FROM {_quote(table)} WHERE {where[table]}", {"pid": pid})
+                for _, _, sql in guards:
+                    c.execute(sql)
+                left = {t: n for t, n in self._forget_plan(c, pid).rows.items() if n}
+                if left:  # cannot happen with a sound schema: never commit half a deletion
+                    raise StoreError(f"{self.path}: rows of {pid!r} remain after deleting: {left}")
+                c.execute("COMMIT")
+            except BaseException:
+                if c.in_transaction:
+                    c.rollback()
+                raise
+            finally:
+                self._open_episodes.clear()
+        self._delete_files(plan)
+        self.scrub()
+        return plan
+
+    def scrub(self) -> None:
+        """Overwrite what deleted rows left in the store's files: checkpoint the WAL into the
+        file, rebuild the file (``VACUUM``, its temporary copy in memory, not in a temporary
+        file), checkpoint again and truncate the WAL to zero bytes. StoreError when another
+        connection keeps a checkpoint from completing."""
+        with self._sql() as c:
+            self._flush_locked()
+            c.execute("PRAGMA secure_delete = ON")
+            c.execute("PRAGMA temp_store = MEMORY")
+            c.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+            c.execute("VACUUM")
+            busy = c.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchone()
+        wal = Path(f"{self.path}-wal")
+        if busy[0] or (wal.exists() and wal.stat().st_size):
+            raise StoreError(
+                f"{self.path}: another process has the store open, so its write-ahead log"
+                " could not be emptied: the deleted rows may linger in it until every other"
+                " process has closed the store (then run: sqlite3 STORE VACUUM)"
+            )
+
+    def _forget_plan(self, c: sqlite3.Connection, pid: str) -> ForgetPlan:
+        where = _forget_predicates(c, self.path)
+        rows = {
+            t: int(c.execute(f"SELECT COUNT(*) FROM {_quote(t)} WHERE {w}", {"pid": pid})
+                   .fetchone()[0])
+            for t, w in where.items()
+        }  # fmt: skip
+        folder = self.videos_folder(pid)
+        inside = folder.resolve() if folder.exists() else folder.absolute()
+        files: list[Path] = []
+        if folder.is_dir() and not folder.is_symlink():
+            for root, dirs, names in os.walk(folder):  # never follows a symlinked folder
+                files.extend(Path(root) / n for n in sorted(names))
+                dirs.sort()
+        known = set(files)
+        missing: list[str] = []
+        outside: list[Path] = []
+        for table, cols in _columns(c).items():
+            if table not in where:
+                continue
+            for col in (x for x in cols if x == "path" or x.endswith("_path")):
+                got = c.execute(
+                    f"SELECT {_quote(col)} FROM {_quote(table)} WHERE {where[table]}",
+                    {"pid": pid},
+                ).fetchall()
+                for (value,) in got:
+                    if not isinstance(value, str) or not value:
+                        continue
+                    p = Path(value)
+                    beside = folder / p.name  # a relative path stored from another folder
+                    if p in known or beside in known:
+                        continue
+                    if p.exists() or p.is_symlink():
+                        parent = p.absolute().parent.resolve()
+                        (files if parent.is_relative_to(inside) else outside).append(p)
+                        known.add(p)
+                    else:
+                        missing.append(value)
+        copies: list[str] = []
+        sessions = c.execute(
+            "SELECT id, kind, config FROM sessions WHERE pid = :pid ORDER BY id", {"pid": pid}
+        ).fetchall()
+        for sid, kind, config in sessions:
+            copies.extend(f"session {sid} ({kind}): {x}" for x in _copies_of(config))
+        return ForgetPlan(pid, rows, tuple(files), tuple(missing), tuple(outside), tuple(copies))
+
+    def _delete_files(self, plan: ForgetPlan) -> None:
+        failed = []
+        for f in plan.files:
+            try:
+                f.unlink()
+            except FileNotFoundError:
+                pass
+            except OSError as e:
+                failed.append(f"{f} ({e.strerror})")
+        folder = self.videos_folder(plan.pid)
+        if folder.is_dir() and not folder.is_symlink():
+            for root, dirs, _ in sorted(os.walk(folder), key=lambda w: -len(w[0])):
+                for d in dirs:
+                    with contextlib.suppress(OSError):
+                        (Path(root) / d).rmdir()
+            with contextlib.suppress(OSError):
+                folder.rmdir()
+        if failed:
+            raise StoreError(
+                f"{self.path}: {plan.pid!r}'s rows are deleted, but not these files:"
+                f" {'; '.join(failed)}"
+            )
+
+
+# --- forgetting: what refers to a participant ----------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ForgetPlan:
+    """What forgetting a participant deletes: ``rows`` per table (in deletion order, every
+    table that can refer to a participant, 0 included), the ``files`` in their video folder,
+    paths the store refers to that are ``missing``, files it refers to ``outside`` that folder
+    (never deleted), and the ``copies`` made elsewhere that the store knows of (run folders,
+    LSL recordings): those only the experimenter can delete."""
+
+    pid: str
+    rows: dict[str, int]
+    files: tuple[Path, ...]
+    missing: tuple[str, ...]
+    outside: tuple[Path, ...]
+    copies: tuple[str, ...]
+
+    @property
+    def total(self) -> int:
+        return sum(self.rows.values())
+
+    @property
+    def empty(self) -> bool:
+        return not self.total and not self.files
+
+
+NO_PARTICIPANT_DATA: frozenset[str] = frozenset()
+"""Tables known to hold nothing of any participant. Every other table must refer to a
+participant, session or episode (a foreign key, or a column named as in
+``REFERENCE_COLUMNS``): forgetting refuses a store with a table it cannot place."""
+
+REFERENCE_COLUMNS: dict[str, tuple[str, str]] = {
+    "pid": ("participants", "pid"),
+    "participant": ("participants", "pid"),
+    "session_id": ("sessions", "id"),
+    "episode_id": ("episodes", "id"),
+}
+"""Columns that refer to a participant by their name, with or without a declared foreign key."""
+
+
+def participant_tables(
+    conn: sqlite3.Connection, path: str | os.PathLike[str] = "store"
+) -> dict[str, list[tuple[str, str, str]]]:
+    """Every table that refers to a participant, directly or through other tables, with its
+    references ``(column, parent table, parent column)`` to such tables, children before
+    parents (the order to delete in), ``participants`` last. Read from the schema: the
+    declared foreign keys and the columns of ``REFERENCE_COLUMNS``. StoreError for a table
+    that is neither reached nor in ``NO_PARTICIPANT_DATA``."""
+    columns = _columns(conn)
+    refs: dict[str, list[tuple[str, str, str]]] = {}
+    for table, cols in columns.items():
+        found: list[tuple[str, str, str]] = []
+        for fk in conn.execute(f"PRAGMA foreign_key_list({_quote(table)})").fetchall():
+            parent, col, pcol = fk[2], fk[3], fk[4]
+            if pcol is None:  # the parent's primary key
+                pk = [r[1] for r in conn.execute(f"PRAGMA table_info({_quote(parent)})") if r[5]]
+                pcol = pk[0] if len(pk) == 1 else None
+            if pcol is not None:
+                found.append((col, parent, pcol))
+        declared = {f[0] for f in found}
+        for col in cols:
+            parent, pcol = REFERENCE_COLUMNS.get(col, (None, None))
+            if parent and parent != table and parent in columns and col not in declared:
+                found.append((col, parent, pcol))
+        refs[table] = found
+    depth = {"participants": 0}
+    for _ in range(len(columns)):  # longest path from participants, by relaxation
+        changed = False
+        for table, found in refs.items():
+            if table == "participants":
+                continue
+            ds = [depth[p] for _, p, _ in found if p in depth and p != table]
+            if ds and depth.get(table) != max(ds) + 1:
+                depth[table] = max(ds) + 1
+                changed = True
+        if not changed:
+            break
+    unplaced = sorted(set(columns) - set(depth) - NO_PARTICIPANT_DATA)
+    if unplaced:
+        raise StoreError(
+            f"{os.fspath(path)}: table {', '.join(unplaced)} refers to no participant, session"
+            " or episode: forget cannot tell whether it holds participant data, so it deletes"
+            " nothing"
+        )
+    order = sorted(depth, key=lambda t: (-depth[t], t))
+    return {t: [r for r in refs[t] if r[1] in depth and r[1] != t] for t in order}
+
+
+def _forget_predicates(conn: sqlite3.Connection, path: Path) -> dict[str, str]:
+    """Table -> the WHERE clause selecting its rows of participant ``:pid`` (children first)."""
+    tables = participant_tables(conn, path)
+    where: dict[str, str] = {"participants": "pid = :pid"}
+    for table in reversed(tables):  # parents first, so each builds on its parents' clauses
+        if table == "participants":
+            continue
+        where[table] = " OR ".join(
+            f"{_quote(col)} IN (SELECT {_quote(pcol)} FROM {_quote(parent)} WHERE {where[parent]})"
+            if parent != "participants" or pcol != "pid"
+            else f"{_quote(col)} = :pid"
+            for col, parent, pcol in tables[table]
+        )
+    return {t: where[t] for t in tables}
+
+
+def _quote(name: str) -> str:
+    return '"' + name.replace('"', '""') + '"'
+
+
+def _on_delete(sql: str | None) -> bool:
+    """Whether a trigger's statement fires on DELETE (its header, before BEGIN)."""
+    head = (sql or "").upper().split("BEGIN", 1)[0]
+    return re.search(r"\bDELETE\s+ON\b", head) is not None
+
+
+def _copies_of(config: Any) -> list[str]:
+    """What a session's stored config says was written elsewhere from it."""
+    try:
+        cfg = json.loads(config) if isinstance(config, str) else None
+    except ValueError:
+        return []
+    if not isinstance(cfg, dict):
+        return []
+    options = cfg.get("options") if isinstance(cfg.get("options"), dict) else {}
+    out = []
+    folder = options.get("out")
+    name = cfg.get("session_folder")
+    if isinstance(folder, str) and folder:
+        out.append(f"run folder {folder} (session.rrd, steps.csv, frames, logs)")
+    elif isinstance(name, str) and name:
+        out.append(f"run folder {name} (under runs/ of where it ran: session.rrd, steps.csv)")
+    if options.get("lsl"):
+        out.append("Lab Streaming Layer outlets (a LabRecorder .xdf file made meanwhile)")
+    return out
 
 
 # --- helpers -------------------------------------------------------------------------------------
