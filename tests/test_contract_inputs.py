@@ -329,6 +329,11 @@ CASES: list[tuple[str, list[str], dict[str, Make]]] = [
         JSON_FILES,
     ),
     ("node agent --model", ["node", "agent", "--session", "s", "--model", "{}"], MODEL_FILES),
+    (
+        "node hub --zenoh-config",
+        ["node", "hub", "--session", "s", "--listen", "tcp/127.0.0.1:0", "--zenoh-config", "{}"],
+        JSON_FILES,
+    ),
     ("node agent --prior", ["node", "agent", "--session", "s", "--prior", "{}"], JSON_FILES),
     (
         "node game --level",

@@ -144,7 +144,7 @@ class BusConfig:
         import zenoh
 
         if self.zenoh_config is not None:
-            config = zenoh.Config.from_file(self.zenoh_config)
+            config = _zenoh_config_from_file(self.zenoh_config)
         else:
             config = zenoh.Config()
         config.insert_json5("mode", json.dumps(self.mode))
@@ -266,14 +266,76 @@ def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
     return config
 
 
-def _check_zenoh_config_file(path: str) -> None:
-    import zenoh
+MAX_CONFIG_BYTES = 1 << 20
+MAX_CONFIG_DEPTH = 64
+
+
+def read_zenoh_config(path: str) -> str:
+    """The text of a zenoh JSON5 config file, checked before zenoh parses it: a regular file
+    (a FIFO would hang the node), at most 1 MiB of UTF-8, nested at most 64 deep (zenoh's
+    parser recurses: a deeply nested file crashes the process). Raises BusError "<file>: ..."."""
+    from app.errors import CommandError
+    from app.outputs import open_input
 
     try:
-        zenoh.Config.from_file(path)
-    except (zenoh.ZError, OSError, ValueError) as e:
+        with open_input(path, "zenoh config") as f:
+            data = f.read(MAX_CONFIG_BYTES + 1)
+    except CommandError as e:
+        raise BusError(str(e)) from None
+    except OSError as e:
+        raise BusError(f"{path}: cannot read the zenoh config ({e.strerror or e})") from None
+    if len(data) > MAX_CONFIG_BYTES:
+        raise BusError(f"{path}: a zenoh config of more than {MAX_CONFIG_BYTES} bytes")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise BusError(f"{path}: not UTF-8 text (byte {e.start})") from None
+    if _depth(text) > MAX_CONFIG_DEPTH:
+        raise BusError(f"{path}: nested more than {MAX_CONFIG_DEPTH} deep")
+    return text
+
+
+def _depth(text: str) -> int:
+    """The deepest nesting of brackets outside strings and comments (JSON5)."""
+    depth = deepest = 0
+    i, n, quote = 0, len(text), ""
+    while i < n:
+        c = text[i]
+        if quote:
+            if c == "\\":
+                i += 1
+            elif c == quote:
+                quote = ""
+        elif c in "\"'":
+            quote = c
+        elif text.startswith("//", i):
+            i = text.find("\n", i)
+            i = n if i < 0 else i
+        elif text.startswith("/*", i):
+            i = text.find("*/", i + 2)
+            i = n if i < 0 else i + 1
+        elif c in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif c in "]}":
+            depth -= 1
+        i += 1
+    return deepest
+
+
+def _zenoh_config_from_file(path: str) -> Any:
+    import zenoh
+
+    text = read_zenoh_config(path)
+    try:
+        return zenoh.Config.from_json5(text)
+    except (zenoh.ZError, ValueError) as e:
         what = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise BusError(f"{path}: not a zenoh config file ({what.split(' at /', 1)[0]})") from None
+
+
+def _check_zenoh_config_file(path: str) -> None:
+    _zenoh_config_from_file(path)
 
 
 def free_loopback_port() -> int:
