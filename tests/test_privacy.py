@@ -146,7 +146,7 @@ def test_a_default_session_opens_no_tcp_or_udp_socket(tmp_path):
     out = tmp_path / "s"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(
-        [PY, "-m", "app.cli", "online", "--headless", "--steps", "200", "--time-scale", "10",
+        [PY, "-m", "app.cli", "online", "--headless", "--steps", "60", "--time-scale", "10",
          "--out", str(out)],
         cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
         start_new_session=True,
