@@ -24,6 +24,7 @@ import uuid
 from pathlib import Path
 
 import pytest
+from support import wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
@@ -111,15 +112,6 @@ def _kill(procs: dict[str, subprocess.Popen]) -> None:
             p.wait(timeout=10)
 
 
-def _wait(cond, timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-
-
 def _read(path: Path) -> str:
     return path.read_text() if path.exists() else ""
 
@@ -172,14 +164,14 @@ def test_the_recipe_across_three_hosts_gives_the_one_machine_session(hosts, tmp_
     procs: dict[str, subprocess.Popen] = {}
     try:
         procs["hub"] = hosts.start("A", ["hub", "--session", "lab1", *sec, *listen], logs["hub"])
-        _wait(lambda: "hub: session lab1 on" in _read(logs["hub"]), 60, "the hub")
+        wait_until(lambda: "hub: session lab1 on" in _read(logs["hub"]), 60, "the hub")
         procs["recorder"] = hosts.start(
             "A",
             ["recorder", "--session", "lab1", "--time-scale", "50", *sec,
              "--connect", hosts.lan("A", proto), "--out", str(rec)],
             logs["recorder"],
         )  # fmt: skip
-        _wait(lambda: "up" in _read(rec / "events.log"), 60, "the recorder")
+        wait_until(lambda: "up" in _read(rec / "events.log"), 60, "the recorder")
         for name, host in (("reaction", "B"), ("agent", "C"), ("game", "A")):
             procs[name] = hosts.start(
                 host,

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support import wait_until
 
 from app.live.protocol import BeliefState, Screen, Step
 from app.live.recorder import STEPS_COLUMNS, StepTable, reproducible_record, true_hypothesis
@@ -39,15 +40,6 @@ def _sleeper(seconds: float = 60.0, ignore_term: bool = False) -> list[str]:
         code += "signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
     code += f"print('up', flush=True)\ntime.sleep({seconds})\n"
     return [PY, "-c", code]
-
-
-def _wait(cond, timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 def _kill_all(pids) -> None:
@@ -125,7 +117,7 @@ def test_supervisor_stops_every_child_also_one_that_ignores_sigterm():
     try:
         a = sup.start(NodeSpec("a", command=_sleeper()))
         b = sup.start(NodeSpec("b", command=_sleeper(ignore_term=True)))
-        _wait(lambda: sum("up" in line for line in lines) == 2, 20, "both children up")
+        wait_until(lambda: sum("up" in line for line in lines) == 2, 20, "both children up")
         assert pid_alive(a.pid) and pid_alive(b.pid)
         t0 = time.monotonic()
         sup.stop()
@@ -146,7 +138,7 @@ def test_supervisor_restarts_a_restartable_node_and_stops_on_an_essential_one():
     try:
         sup.start(NodeSpec("reaction", command=crash, essential=False, restarts=2))
         sup.start(NodeSpec("agent", command=_sleeper()))
-        _wait(
+        wait_until(
             lambda: (sup.poll(), sup.restarts["reaction"] == 2 and not sup.alive("reaction"))[1],
             20,
             "two restarts",
@@ -158,7 +150,7 @@ def test_supervisor_restarts_a_restartable_node_and_stops_on_an_essential_one():
         assert len([p for n, p in sup.pids if n == "reaction"]) == 3
         os.kill(sup.children["agent"].pid, signal.SIGKILL)
         with pytest.raises(NodeFailed, match="agent node was killed"):
-            _wait(lambda: sup.poll() and False, 20, "the agent's death")
+            wait_until(lambda: sup.poll() and False, 20, "the agent's death")
     finally:
         sup.stop()
         _kill_all(pid for _, pid in sup.pids)
@@ -181,7 +173,7 @@ def test_a_child_goes_when_its_supervisor_is_killed_with_sigkill(tmp_path):
     parent = subprocess.Popen([PY, "-c", script], cwd=ROOT, start_new_session=True)
     child_pid = None
     try:
-        _wait(
+        wait_until(
             lambda: (tmp_path / "pid").exists() and (tmp_path / "pid").read_text(), 20, "the child"
         )
         child_pid = int((tmp_path / "pid").read_text())
@@ -189,7 +181,7 @@ def test_a_child_goes_when_its_supervisor_is_killed_with_sigkill(tmp_path):
         assert pid_alive(child_pid)
         os.kill(parent.pid, signal.SIGKILL)
         parent.wait(timeout=10)
-        _wait(lambda: not pid_alive(child_pid), 5, "the orphan to go")
+        wait_until(lambda: not pid_alive(child_pid), 5, "the orphan to go")
     finally:
         with contextlib.suppress(ProcessLookupError):
             os.killpg(parent.pid, signal.SIGKILL)
@@ -446,8 +438,8 @@ def test_sigterm_stops_the_session_and_every_node_within_5_s(tmp_path):
     out = tmp_path / "session"
     proc = _start(_online(out, steps=200), tmp_path / "online.log")
     try:
-        _wait(lambda: len(_logged_pids(out / "events.log")) == 3, 60, "three nodes started")
-        _wait(lambda: len(_rows(out / "steps.csv")) >= 5, 60, "the first steps")
+        wait_until(lambda: len(_logged_pids(out / "events.log")) == 3, 60, "three nodes started")
+        wait_until(lambda: len(_rows(out / "steps.csv")) >= 5, 60, "the first steps")
         pids = _logged_pids(out / "events.log")
         assert all(pid_alive(p) for p in pids)
         t0 = time.monotonic()
@@ -471,8 +463,8 @@ def test_a_killed_reaction_node_is_restarted_and_the_session_completes(tmp_path)
     out = tmp_path / "session"
     proc = _start(_online(out, steps=160), tmp_path / "online.log")
     try:
-        _wait(lambda: "reaction" in _logged_pids(out / "events.log").values(), 60, "reaction")
-        _wait(lambda: len(_rows(out / "steps.csv")) >= 30, 60, "30 steps")
+        wait_until(lambda: "reaction" in _logged_pids(out / "events.log").values(), 60, "reaction")
+        wait_until(lambda: len(_rows(out / "steps.csv")) >= 30, 60, "30 steps")
         (reaction,) = [p for p, n in _logged_pids(out / "events.log").items() if n == "reaction"]
         os.kill(reaction, signal.SIGKILL)
         code = proc.wait(timeout=90)
@@ -529,7 +521,7 @@ def test_nodes_run_alone_and_the_recorder_node_records_them(tmp_path):
     try:
         for name, args in cmds.items():
             if name == "agent":  # the recorder first, so that it sees every step
-                _wait(lambda: "up" in _read(out / "events.log"), 30, "the recorder")
+                wait_until(lambda: "up" in _read(out / "events.log"), 30, "the recorder")
             procs[name] = _start(
                 [PY, "-m", "app.cli", "node", *map(str, args)], tmp_path / f"{name}.log"
             )
@@ -551,8 +543,8 @@ def test_a_dead_agent_stops_the_session_with_a_clear_error(tmp_path):
     out = tmp_path / "session"
     proc = _start(_online(out, steps=200), tmp_path / "online.log")
     try:
-        _wait(lambda: len(_logged_pids(out / "events.log")) == 3, 60, "three nodes started")
-        _wait(lambda: len(_rows(out / "steps.csv")) >= 5, 60, "the first steps")
+        wait_until(lambda: len(_logged_pids(out / "events.log")) == 3, 60, "three nodes started")
+        wait_until(lambda: len(_rows(out / "steps.csv")) >= 5, 60, "the first steps")
         pids = _logged_pids(out / "events.log")
         (agent,) = [p for p, n in pids.items() if n == "agent"]
         os.kill(agent, signal.SIGKILL)
@@ -595,7 +587,7 @@ def test_the_recorder_writes_rows_as_they_come_and_counts_garbage(tmp_path):
         ):
             for junk in (b"", b"\xff\xfe", b'{"v": 2, "kind": "step", "step": NaN}', b"[]"):
                 rec.on_sample(_Sample(key, junk))
-        _wait(lambda: len(_rows(tmp_path / "steps.csv")) == 2, 10, "rows before the end")
+        wait_until(lambda: len(_rows(tmp_path / "steps.csv")) == 2, 10, "rows before the end")
     finally:
         rec.close(drain=0.0)
     rows = _rows(tmp_path / "steps.csv")

@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 import pytest
+from support import wait_until
 
 zenoh = pytest.importorskip("zenoh")
 pytest.importorskip("cryptography")
@@ -288,15 +289,6 @@ def _start(args: list[str], log: Path):
         )
 
 
-def _wait_for(cond, timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-
-
 def _forge(captured: dict[str, list[bytes]]) -> list[tuple[str, bytes]]:
     """Well-formed messages that would change the session if delivered: the clean run's
     actions with another action, its last beliefs early, its steps again (out of order)."""
@@ -357,7 +349,7 @@ def _session(
     try:
         for node, args in cmds.items():
             if node == "agent":
-                _wait_for(lambda: "up" in _text(out / "events.log"), 60, "the recorder")
+                wait_until(lambda: "up" in _text(out / "events.log"), 60, "the recorder")
             procs[node] = _start(args, tmp / f"{name}-{node}.log")
             if node == "agent" and rogue_sessions:
                 rogue.start()
@@ -402,7 +394,7 @@ def _hub(tmp: Path, keys: Path, session: str):
     log = tmp / "hub.log"
     proc = _start(["hub", "--session", session, "--listen", endpoint, "--tls", keys], log)
     try:
-        _wait_for(lambda: "hub: session" in _text(log) or proc.poll() is not None, 60, "the hub")
+        wait_until(lambda: "hub: session" in _text(log) or proc.poll() is not None, 60, "the hub")
         assert proc.poll() is None, _text(log)
         yield endpoint
     finally:
