@@ -457,7 +457,7 @@ def test_a_build_process_that_dies_is_a_clear_error(tmp_path):
 
 def test_the_build_environment_pins_the_kernels_whatever_the_callers():
     caller = {
-        "HOME": "/home/someone",
+        "LANG": "C.UTF-8",  # an unrelated variable: kept
         "ATEN_CPU_CAPABILITY": "avx512",
         "MKL_CBWR": "AVX512",
         "MKL_ENABLE_INSTRUCTIONS": "AVX512",
@@ -466,7 +466,7 @@ def test_the_build_environment_pins_the_kernels_whatever_the_callers():
         "OMP_NUM_THREADS": "16",
     }
     env = pinned_environment(caller)
-    assert env["HOME"] == "/home/someone"
+    assert env["LANG"] == "C.UTF-8"
     assert {k: env[k] for k in PINNED_ENV} == PINNED_ENV  # ATEN_CPU_CAPABILITY=default, ...
     dropped = {"MKL_ENABLE_INSTRUCTIONS", "ONEDNN_MAX_CPU_ISA", "NPY_ENABLE_CPU_FEATURES"}
     assert not dropped & set(env)
