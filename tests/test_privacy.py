@@ -76,10 +76,18 @@ def test_a_collection_its_export_and_a_face_extraction_are_private(tmp_path):
          "50", "--source", "sim", "--steps", "20", "--practice-steps", "5"],
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
-    done = _under_umask(0o000, ["export", store, root / "dataset"])
-    assert done.returncode == 0, done.stderr
     video = tmp_path / "face.mp4"  # an input, outside the checked folder
     make_test_video(video, config=SyntheticConfig(script=(("neutral", 0.5), ("smile", 0.5))))
+    # a participant who consents to keeping the raw video: the store keeps it beside itself
+    done = _under_umask(
+        0o000,
+        ["collect", "--participant", "P02", "--store", store, "--headless", "--time-scale",
+         "2", "--source", f"camera:{video}", "--episodes", "1", "--steps", "3",
+         "--practice-steps", "0", "--consent-video"],
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    done = _under_umask(0o000, ["export", store, root / "dataset"])
+    assert done.returncode == 0, done.stderr
     done = _under_umask(
         0o000,
         ["face", "extract", video, "--out", root / "face" / "frames.csv", "--preview",
@@ -89,6 +97,7 @@ def test_a_collection_its_export_and_a_face_extraction_are_private(tmp_path):
     written = _modes(root)
     assert any(n.startswith("dataset/") and n.endswith(".csv") for n in written), written
     assert any(n.startswith("face/preview/") for n in written), written
+    assert any(".videos/P02/" in n for n in written), written  # the raw video
     assert _not_private(root) == {}, written
 
 
