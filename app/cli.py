@@ -13,19 +13,19 @@ import sys
 import traceback
 from collections.abc import Sequence
 
-from app import (
-    cmd_collect,
-    cmd_dataset,
-    cmd_evaluate,
-    cmd_face,
-    cmd_features,
-    cmd_forget,
-    cmd_keys,
-    cmd_online,
-    cmd_replay,
-    cmd_robotaxi,
-    cmd_study,
-    cmd_train,
+from app.commands import (
+    collect,
+    dataset,
+    evaluate,
+    face,
+    features,
+    forget,
+    keys,
+    online,
+    replay,
+    robotaxi,
+    study,
+    train,
 )
 from app.errors import (
     EXIT_ERROR,
@@ -66,18 +66,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="show the full traceback of an error (may also follow the command's own options)",
     )
     commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    cmd_robotaxi.register(commands)
-    cmd_features.register(commands)
-    cmd_face.register(commands)
-    cmd_dataset.register(commands)
-    cmd_train.register(commands)
-    cmd_evaluate.register(commands)
-    cmd_online.register(commands)
-    cmd_study.register(commands)
-    cmd_forget.register(commands)
-    cmd_replay.register(commands)
-    cmd_collect.register(commands)
-    cmd_keys.register(commands)
+    robotaxi.register(commands)
+    features.register(commands)
+    face.register(commands)
+    dataset.register(commands)
+    train.register(commands)
+    evaluate.register(commands)
+    online.register(commands)
+    study.register(commands)
+    forget.register(commands)
+    replay.register(commands)
+    collect.register(commands)
+    keys.register(commands)
     return parser
 
 

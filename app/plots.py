@@ -230,7 +230,8 @@ def tau_vs_events_figure(
 
 
 def prior_curves(result: Mapping[str, Any], path: Path) -> Path:
-    """Tau and KL after n events from each prior (:func:`app.evaluation.prior_experiment`)."""
+    """Tau and KL after n events from each prior
+    (:func:`app.bridges.evaluation.prior_experiment`)."""
     return _save(prior_curves_figure(result), path)
 
 
@@ -255,7 +256,7 @@ def prior_curves_figure(result: Mapping[str, Any]):
 
 
 def reliability(calibration: Mapping[str, Any], path: Path) -> Path:
-    """The reliability diagram of :func:`app.evaluation.calibration_report`."""
+    """The reliability diagram of :func:`app.bridges.evaluation.calibration_report`."""
     return _save(reliability_figure(calibration), path)
 
 

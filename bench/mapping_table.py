@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.evaluation import (
+from app.bridges.evaluation import (
     compare_baselines,
     fit_logistic,
     holdout_predictions,
@@ -44,7 +44,7 @@ from app.evaluation import (
     random_ranking_tau,
     wilcoxon_greater,
 )
-from app.stage1 import SimulationConfig, simulate_dataset
+from app.bridges.stage1 import SimulationConfig, simulate_dataset
 from reaction.dataset import Dataset
 from reaction.features import FeatureConfig
 from reaction.mapping import MappingModel

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.rankings import reward_tables
+from app.bridges.rankings import reward_tables
 from robotaxi.agents import TRUE_RANKING, ranking_rewards
 from robotaxi.env import RobotaxiEnv
 from robotaxi.level import Heading, load_level

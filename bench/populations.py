@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.timelines import episode_timeline
+from app.bridges.timelines import episode_timeline
 from reaction.simulator import SimulatedParticipant, ideal_observer, load_population
 from robotaxi.agents import MixedAgent
 from robotaxi.env import RobotaxiEnv

@@ -55,7 +55,7 @@ def _median_replay(fn, runs: int) -> tuple[float, float]:
 def bench_replay(runs: int, tmp: Path, steps: int | None) -> list[tuple[str, float, float]]:
     import torch
 
-    from app.stage1 import SimulationConfig, simulate_dataset
+    from app.bridges.stage1 import SimulationConfig, simulate_dataset
     from app.study.replay import AgentSettings, dataset_recordings, replay_agent, replay_recording
     from app.study.store import Store
     from reaction.mapping import load_model

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from app.stage1 import SimulationConfig, simulate_dataset
+from app.bridges.stage1 import SimulationConfig, simulate_dataset
 from belief import Belief
 from reaction.align import LabelledWindows, event_windows
 from reaction.dataset import Dataset

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from app.stage1 import SimulationConfig, simulate_dataset
+from app.bridges.stage1 import SimulationConfig, simulate_dataset
 from reaction.dataset import Dataset
 from reaction.features import FeatureConfig
 from reaction.training import (

@@ -20,7 +20,7 @@ Ranking = tuple[ObjectType, ObjectType, ObjectType]
 """Object types from most to least rewarding.
 
 The game names a ranking by its objects only; it keeps no numbered list of the six. The one
-indexed order is the belief's (``belief.HYPOTHESES``), and ``app.rankings`` converts between
+indexed order is the belief's (``belief.HYPOTHESES``), and ``app.bridges.rankings`` converts between
 the two by object name.
 """
 
@@ -79,8 +79,8 @@ class RankingAgent(PlannerAgent):
     """Plans for one of the 6 rankings, which the caller always names.
 
     There is no default ranking: a learner starts from its prior's MAP with ties broken
-    fairly (``belief.choose_ranking(prior, rng)``, converted by ``app.rankings``), never from
-    the true ranking, and calls :meth:`set_ranking` with its current choice before every step.
+    fairly (``belief.choose_ranking(prior, rng)``, converted by ``app.bridges.rankings``), never
+    from the true ranking, and calls :meth:`set_ranking` with its current choice before every step.
     """
 
     def __init__(self, level: Level, ranking: Ranking, gamma: float = GAMMA) -> None:

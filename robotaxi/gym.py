@@ -25,7 +25,7 @@ whatever reward the agent is given).
 Rewards: by default the level's table (``ranking`` reorders it, +6/-1/-5 best to worst). With
 ``rewards`` the agent is paid from another source instead: a mapping ``{object name: reward}``
 or a callable ``name -> reward`` read at each pickup (so a belief that learns during the
-episode pays its current value). ``app.gym_rewards`` builds both from a ``belief.Belief``.
+episode pays its current value). ``app.bridges.gym_rewards`` builds both from a ``belief.Belief``.
 
 Seeding: ``reset(seed=n)`` places the objects exactly as the project's episode ``n`` does
 (:func:`robotaxi.episode.rollout`, ``empathic robotaxi watch --seed n``): the environment's

@@ -54,7 +54,7 @@ def shared():
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory):
     """A small simulated stage-1 dataset: 4 participants x 3 episodes from a pool of 3."""
-    from app.stage1 import SimulationConfig, simulate_dataset
+    from app.bridges.stage1 import SimulationConfig, simulate_dataset
 
     root = tmp_path_factory.mktemp("tiny") / "dataset"
     simulate_dataset(root, SimulationConfig(participants=4, episodes=3, pool=3, seed=99))

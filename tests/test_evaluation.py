@@ -10,7 +10,7 @@ import shutil
 import numpy as np
 import pytest
 
-from app.evaluation import (
+from app.bridges.evaluation import (
     RANDOM_RANKING_TAU,
     BaselineSplitError,
     EvaluationError,

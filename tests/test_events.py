@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.evaluation import event_predictions, inference_threads
+from app.bridges.evaluation import event_predictions, inference_threads
 from reaction.dataset import Dataset
 from reaction.events import (
     EventNotReadyError,

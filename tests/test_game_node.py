@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from app.cli import Parser
-from app.cmd_online import node_parser
+from app.commands.online import node_parser
 from app.errors import CommandError
 from app.live import game_node
 from app.live.bus import BusConfig, free_loopback_port, open_session

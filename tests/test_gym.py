@@ -15,8 +15,8 @@ gymnasium = pytest.importorskip("gymnasium", reason="needs the [gym] extra (gymn
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 from gymnasium.vector import SyncVectorEnv  # noqa: E402
 
-from app.gym_rewards import BeliefReward, expected_rewards, map_rewards  # noqa: E402
-from app.rankings import reward_table  # noqa: E402
+from app.bridges.gym_rewards import BeliefReward, expected_rewards, map_rewards  # noqa: E402
+from app.bridges.rankings import reward_table  # noqa: E402
 from belief import HYPOTHESES, TRUE_HYPOTHESIS, WORST, Belief, hypothesis_index  # noqa: E402
 from robotaxi.agents import RandomAgent  # noqa: E402
 from robotaxi.env import RobotaxiEnv  # noqa: E402

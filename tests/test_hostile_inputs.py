@@ -21,7 +21,7 @@ def small_dataset(tmp_path_factory):
     import json
     from importlib import resources
 
-    from app.stage1 import SimulationConfig, simulate_dataset
+    from app.bridges.stage1 import SimulationConfig, simulate_dataset
 
     root = tmp_path_factory.mktemp("hostile")
     level = json.loads((resources.files("robotaxi") / "levels" / "8x8-blank.json").read_text())

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from app.stage1 import SimulationConfig
+from app.bridges.stage1 import SimulationConfig
 from app.study.export import simulate_into_store
 from app.study.store import Store
 

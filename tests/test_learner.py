@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from app.evaluation import event_predictions, inference_threads
+from app.bridges.evaluation import event_predictions, inference_threads
 from app.live.game_loop import GameLoop
 from app.live.learner import NO_OFFSET, OnlineLearner
 from app.live.protocol import End, Offset, Step
@@ -288,8 +288,8 @@ def test_the_first_ranking_is_a_fair_pick_among_the_prior_ties(model):
 
 
 def test_map_is_sticky_while_tied_and_the_plan_is_the_ranking_agents(model):
+    from app.bridges.rankings import ranking_agent
     from app.live.game_loop import state_from_step
-    from app.rankings import ranking_agent
 
     steps = game_steps(30)
     learner = OnlineLearner(model, LEVEL, None, seed=11)

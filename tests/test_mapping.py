@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import torch
 
-from app.cmd_train import PINNED_ENV, pinned_environment
+from app.commands.train import PINNED_ENV, pinned_environment
 from app.live.supervisor import pid_alive
 from reaction.features import FeatureConfig
 from reaction.mapping import (

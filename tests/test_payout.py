@@ -8,7 +8,7 @@ import sqlite3
 
 import pytest
 
-from app.cmd_study import read_payout_table
+from app.commands.study import read_payout_table
 from app.errors import CommandError
 from app.study.payout import (
     ROBOTAXI,

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.timelines import episode_timeline
+from app.bridges.timelines import episode_timeline
 from reaction.dataset import Dataset
 from reaction.features import FeatureConfig, extract
 from reaction.simulator import (

@@ -1,4 +1,4 @@
-"""app.rankings: belief index i plans with exactly hypothesis i's reward table, for all six."""
+"""app.bridges.rankings: belief index i plans with exactly hypothesis i's reward table (all six)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import itertools
 import numpy as np
 import pytest
 
-from app.rankings import (
+from app.bridges.rankings import (
     belief_index,
     game_ranking,
     hypothesis,

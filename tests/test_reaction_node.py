@@ -23,7 +23,7 @@ import zenoh
 
 from app.cli import Parser
 from app.cli import main as cli_main
-from app.cmd_online import node_parser
+from app.commands.online import node_parser
 from app.live import reaction_node
 from app.live.bus import BusConfig, free_loopback_port, open_session
 from app.live.protocol import Clock, Decoder, End, Keys, Screen, Step, Sync, encode

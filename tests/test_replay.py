@@ -95,7 +95,7 @@ def test_a_what_if_prior_changes_the_replayed_belief(cli, online_session, tmp_pa
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    from app.stage1 import SimulationConfig, simulate_dataset
+    from app.bridges.stage1 import SimulationConfig, simulate_dataset
 
     root = tmp_path_factory.mktemp("replay") / "data"
     simulate_dataset(root, SimulationConfig(participants=2, episodes=2, pool=2, seed=11))
@@ -104,7 +104,7 @@ def dataset(tmp_path_factory):
 
 @pytest.mark.parametrize("engine", ["batch", "stream"])
 def test_a_dataset_episode_gets_the_per_event_probabilities_of_evaluate(model, dataset, engine):
-    from app.evaluation import event_predictions
+    from app.bridges.evaluation import event_predictions
     from reaction.dataset import Dataset
     from reaction.training import load_episodes
 

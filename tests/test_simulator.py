@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from app.timelines import episode_timeline
+from app.bridges.timelines import episode_timeline
 from reaction.align import event_windows
 from reaction.features import FAU_NAMES, FeatureConfig, extract
 from reaction.schema import AU_R_COLUMNS

@@ -7,8 +7,8 @@ import json
 
 import pytest
 
-from app.cmd_train import evaluation_holdout, load_dataset
-from app.stage1 import SimulationConfig, simulate_dataset
+from app.bridges.stage1 import SimulationConfig, simulate_dataset
+from app.commands.train import evaluation_holdout, load_dataset
 from reaction.dataset import Dataset
 from reaction.features import FeatureConfig
 from reaction.mapping import load_model

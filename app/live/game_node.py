@@ -38,6 +38,7 @@ from collections import Counter
 from typing import Any
 
 from app.argtypes import POSITIVE_INT, float_in
+from app.bridges.timelines import PICKUP_PERIOD, STEP_PERIOD
 from app.errors import EXIT_OK, CommandError
 from app.live.bus import LINGER_S, Publishers, bus_config_from_args, open_session
 from app.live.clock import SessionClock
@@ -53,7 +54,6 @@ from app.live.protocol import (
     encode,
 )
 from app.live.signals import install_stop_signals
-from app.timelines import PICKUP_PERIOD, STEP_PERIOD
 from robotaxi.level import builtin_levels, load_level
 
 STUDY_STEP_PERIOD = 0.75

@@ -51,8 +51,8 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
+from app.bridges.rankings import ranking_agent, set_agent_hypothesis
 from app.live.protocol import Action, BeliefState, End, Offset, Prediction, Step
-from app.rankings import ranking_agent, set_agent_hypothesis
 from belief import Belief, choose_ranking, hypothesis_index
 from reaction.events import (
     DROP_REASONS,

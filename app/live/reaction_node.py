@@ -44,6 +44,7 @@ from pathlib import Path
 from typing import Any
 
 from app.argtypes import NON_NEGATIVE_INT, SEED, float_in
+from app.bridges.timelines import NearMisses
 from app.errors import EXIT_OK
 from app.live.bus import LINGER_S, Publishers, bus_config_from_args, open_session
 from app.live.clock import OffsetEstimate, estimate_offset
@@ -62,7 +63,6 @@ from app.live.protocol import (
     new_source_id,
 )
 from app.live.signals import install_stop_signals
-from app.timelines import NearMisses
 from reaction.schema import FPS, Frame
 from reaction.sources import FrameSource, SourceError, Stimulus, open_source, parse_source
 

@@ -39,8 +39,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from app.bridges.timelines import PICKUP_PERIOD, STEP_PERIOD
 from app.live.clock import OffsetEstimate, SessionClock, estimate_offset
-from app.timelines import PICKUP_PERIOD, STEP_PERIOD
 from reaction.sources import FrameSource, Stimulus
 from reaction.timeline import REWARD_CLASSES
 from robotaxi.agents import MixedAgent

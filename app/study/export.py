@@ -92,7 +92,7 @@ def episode_timeline_from_store(store: Store, row: dict) -> Timeline:
 
 
 def _near_misses(steps: list[Step], states: list[dict]) -> list[NearMiss]:
-    """Where the taxi came next to an object and did not take it next (app.timelines'
+    """Where the taxi came next to an object and did not take it next (app.bridges.timelines'
     rule, on the stored states: ``head`` and ``objects`` as [x, y, name])."""
     out: list[NearMiss] = []
     before: set = set()
@@ -268,10 +268,10 @@ def open_stores(paths: Sequence[str | os.PathLike[str]]) -> Iterator[list[Store]
 
 def simulate_into_store(store: Store, config: Any, model: Any = None) -> list[int]:
     """Fill ``store`` as collection sessions of simulated participants would, drawing exactly
-    what ``app.stage1.simulate_dataset(config, model)`` draws: the same participants watch
+    what ``app.bridges.stage1.simulate_dataset(config, model)`` draws: the same participants watch
     the same episodes with the same timelines and frames (annotations are not stored). Each
     participant gets one finished session with its ledger. Returns the session ids."""
-    from app.stage1 import SimulationConfig, simulation_draws
+    from app.bridges.stage1 import SimulationConfig, simulation_draws
     from app.study.payout import ROBOTAXI, episode_entries, start_entry
     from reaction.simulator import ReactionModel
 

@@ -282,7 +282,7 @@ def _point(
 def timeline_truth(timeline: Timeline) -> Hypothesis | None:
     """The true ranking of a recorded episode, read from its reward events as ``empathic
     evaluate`` reads it; None when they cannot tell it."""
-    from app.evaluation import EvaluationError, episode_truth
+    from app.bridges.evaluation import EvaluationError, episode_truth
 
     events = timeline.events()
     try:

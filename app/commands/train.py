@@ -717,7 +717,7 @@ def _record_error(what: str, source: Any = None) -> ValueError:
     """A model whose recorded split cannot be read: scoring it would risk the episodes it
     trained on, so it is refused. The error names ``source`` (the model file) when known; else
     it is the error ``evaluate`` reports under the model file's name."""
-    from app.evaluation import BaselineSplitError
+    from app.bridges.evaluation import BaselineSplitError
     from reaction.split import SplitError
 
     what = f"the model's recorded split cannot be read: {what}"
@@ -994,7 +994,7 @@ def build_default(out: Path, seed: int = 7, device_name: str = "cpu", progress: 
     caller saves it). Its weights are the shipped file's only in the pinned process that
     ``model build-default`` runs it in (:func:`pinned_environment`): elsewhere they depend on
     the CPU."""
-    from app.stage1 import SimulationConfig, simulate_dataset
+    from app.bridges.stage1 import SimulationConfig, simulate_dataset
 
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "simulated"

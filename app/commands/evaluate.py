@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from app.argtypes import SEED, float_in, int_in
-from app.cmd_train import evaluation_holdout, load_dataset, train_model
+from app.commands.train import evaluation_holdout, load_dataset, train_model
 from app.errors import CommandError
 from app.outputs import check_output_dir, write_bytes, write_text
 
@@ -148,7 +148,7 @@ def _load(args: argparse.Namespace, files: tuple[str, ...], suffix: str):
 @contextmanager
 def _evaluation_errors(model: Path, dataset: Path) -> Iterator[None]:
     """Name the file a library error is about (their messages do not)."""
-    from app.evaluation import BaselineSplitError, EvaluationError
+    from app.bridges.evaluation import BaselineSplitError, EvaluationError
     from reaction.mapping import FeatureMismatchError
 
     try:
@@ -163,7 +163,7 @@ def _evaluation_errors(model: Path, dataset: Path) -> Iterator[None]:
 
 def _evaluate(args: argparse.Namespace) -> int:
     from app import plots
-    from app.evaluation import (
+    from app.bridges.evaluation import (
         calibration_report,
         evaluate_predictions,
         holdout_predictions,
@@ -261,8 +261,8 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 def _baselines(args, model, dataset, data, holdout, preds, scored, parts) -> dict[str, Any]:
     """The logistic regression, the random ranking and (simulated data) the ideal observer,
-    on the mapping's holdout events; see :func:`app.evaluation.compare_baselines`."""
-    from app.evaluation import (
+    on the mapping's holdout events; see :func:`app.bridges.evaluation.compare_baselines`."""
+    from app.bridges.evaluation import (
         compare_baselines,
         fit_logistic,
         holdout_predictions,
@@ -311,7 +311,7 @@ def _report_json(report: dict[str, Any], model: Path) -> str:
 
 
 def _print_calibration(c: dict[str, Any]) -> None:
-    from app.evaluation import per_event_text
+    from app.bridges.evaluation import per_event_text
 
     p = c["predicted"]
     t = c["temperature"]
@@ -367,7 +367,7 @@ def _ablation_plan(args: argparse.Namespace, model, holdout: dict[str, str]) -> 
     """What the ablations retrain with, read from the model's training record and checked
     before any work: its settings and hyper-parameters (errors name the model file) and its
     split, which must be the one evaluated here."""
-    from app.cmd_train import model_split
+    from app.commands.train import model_split
     from reaction.search import check_params
     from reaction.training import TrainConfig
 
@@ -403,7 +403,7 @@ def _ablations(
     """Retrain without the auxiliary task, on FAU only and on head motion only (with the
     settings of :func:`_ablation_plan`); their summaries go into ``into``, their tau curves
     are returned."""
-    from app.evaluation import evaluate_holdout
+    from app.bridges.evaluation import evaluate_holdout
     from app.plots import early_stopping_ce
 
     variants = {
@@ -444,7 +444,7 @@ def _ablations(
 
 def _priors(args: argparse.Namespace) -> int:
     from app import plots
-    from app.evaluation import prior_experiment
+    from app.bridges.evaluation import prior_experiment
 
     with _evaluation_errors(args.model, args.dataset):
         out, model, _, data, holdout, which = _load(args, PRIORS_FILES, "_priors")

@@ -103,7 +103,7 @@ def register(commands: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--live-session", default="replay", metavar="ID", help="--realtime: the zenoh session id"
     )
-    from app.cmd_online import TIME_SCALE
+    from app.commands.online import TIME_SCALE
 
     p.add_argument(
         "--time-scale",
@@ -314,7 +314,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _trained_labels(args: argparse.Namespace, model: Any) -> set[str]:
     """'participant/episode' labels of the dataset's episodes the mapping trained on."""
-    from app.cmd_train import trained_episodes
+    from app.commands.train import trained_episodes
     from reaction.dataset import Dataset
 
     return {f"{p}/{e}" for p, e in trained_episodes(model, Dataset.open(args.source))}

@@ -5,7 +5,7 @@ reward}`` or a callable ``name -> reward``. This module builds both from a ``bel
 so an outside agent can learn from implicit feedback the way the online agent does:
 
 - ``"expected"``: each object's reward averaged over the hypotheses, weighted by the belief;
-- ``"map"``: the reward table of the MAP hypothesis (as ``app.rankings.reward_table`` makes
+- ``"map"``: the reward table of the MAP hypothesis (as ``app.bridges.rankings.reward_table`` makes
   it), ties broken with a seeded generator and kept while still tied (``belief.choose_ranking``,
   as the online agent keeps its ranking).
 
@@ -19,7 +19,7 @@ from typing import Literal
 
 import numpy as np
 
-from app.rankings import reward_table
+from app.bridges.rankings import reward_table
 from belief import HYPOTHESES, OBJECTS, Belief, choose_ranking
 
 Mode = Literal["expected", "map"]

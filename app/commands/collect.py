@@ -17,9 +17,9 @@ from pathlib import Path
 from typing import Any
 
 from app.argtypes import POSITIVE_INT, SEED, float_in, int_in
+from app.bridges.timelines import PICKUP_PERIOD, STEP_PERIOD
 from app.errors import EXIT_INTERRUPTED, EXIT_OK, CommandError, warn
 from app.outputs import check_output_dir
-from app.timelines import PICKUP_PERIOD, STEP_PERIOD
 
 _MAX_JSON = 1 << 20  # a payout table or a survey is a few hundred bytes
 

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from app.timelines import PICKUP_PERIOD, STEP_PERIOD, episode_timeline
+from app.bridges.timelines import PICKUP_PERIOD, STEP_PERIOD, episode_timeline
 from reaction.dataset import DatasetWriter
 from reaction.simulator import ANNOTATIONS, ReactionModel, SimulatedParticipant
 from robotaxi.agents import MixedAgent

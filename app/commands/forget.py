@@ -8,7 +8,7 @@ import os
 import stat
 from pathlib import Path
 
-from app.cmd_study import STORE_NOTE
+from app.commands.study import STORE_NOTE
 from app.errors import EXIT_VERDICT, CommandError
 
 NOT_RECORDED = (

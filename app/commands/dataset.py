@@ -114,8 +114,8 @@ def _read_population(args: argparse.Namespace):
 
 
 def _simulate(args: argparse.Namespace) -> int:
+    from app.bridges.stage1 import SimulationConfig, simulate_dataset
     from app.errors import warn
-    from app.stage1 import SimulationConfig, simulate_dataset
     from reaction.dataset import MIN_EPISODES_FOLDS, MIN_EPISODES_SPLIT
     from reaction.timeline import REWARD_CLASSES
     from robotaxi.level import load_level

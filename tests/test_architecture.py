@@ -1,0 +1,153 @@
+"""The layers of the code, checked by reading it: every import (at module level and inside
+functions) of app/, reaction/, robotaxi/ and belief/ is resolved with ``ast``, and the
+graph of project modules must have no cycle; a command never imports another command; the
+domain packages never import app; belief needs neither torch nor zenoh; robotaxi knows
+nothing of reaction or belief."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+PACKAGES = ("app", "reaction", "robotaxi", "belief")
+
+
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def _modules() -> dict[str, Path]:
+    found = {}
+    for package in PACKAGES:
+        for path in sorted((ROOT / package).rglob("*.py")):
+            found[_module_name(path)] = path
+    return found
+
+
+def _imported_names(name: str, path: Path) -> set[str]:
+    """Every dotted name the module imports (``from a import b`` gives ``a`` and ``a.b``)."""
+    is_package = path.name == "__init__.py"
+    names: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+        if isinstance(node, ast.Import):
+            names.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = name.split(".")
+                if not is_package:
+                    base = base[:-1]
+                base = base[: len(base) - (node.level - 1)]
+                module = ".".join(base + ([node.module] if node.module else []))
+            else:
+                module = node.module or ""
+            names.add(module)
+            names.update(f"{module}.{alias.name}" for alias in node.names)
+    return names
+
+
+def _resolve(imported: str, modules: dict[str, Path]) -> str | None:
+    """The project module an imported name lives in (its longest known prefix), if any."""
+    parts = imported.split(".")
+    while parts:
+        candidate = ".".join(parts)
+        if candidate in modules:
+            return candidate
+        parts.pop()
+    return None
+
+
+def import_graph() -> tuple[dict[str, set[str]], dict[str, set[str]]]:
+    """The project-module graph, and each module's raw imported names."""
+    modules = _modules()
+    graph: dict[str, set[str]] = {}
+    raw: dict[str, set[str]] = {}
+    for name, path in modules.items():
+        imported = _imported_names(name, path)
+        raw[name] = imported
+        targets = {_resolve(i, modules) for i in imported}
+        # A package's own __init__ is imported on the way to any of its modules: that is
+        # Python's doing, not a dependency a reader follows, so it is no edge.
+        graph[name] = {t for t in targets if t and t != name and not name.startswith(t + ".")}
+    return graph, raw
+
+
+def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    state: dict[str, int] = {}  # 1 on the current path, 2 done
+    path: list[str] = []
+
+    def visit(node: str) -> list[str] | None:
+        state[node] = 1
+        path.append(node)
+        for nxt in sorted(graph.get(node, ())):
+            if state.get(nxt) == 1:
+                return [*path[path.index(nxt) :], nxt]
+            if nxt not in state and (cycle := visit(nxt)):
+                return cycle
+        path.pop()
+        state[node] = 2
+        return None
+
+    for node in sorted(graph):
+        if node not in state and (cycle := visit(node)):
+            return cycle
+    return None
+
+
+def test_the_walk_sees_imports_inside_functions_and_relative_ones():
+    graph, _ = import_graph()
+    assert "app.commands.online" in graph
+    assert "app.live.session" in graph["app.commands.online"]  # imported inside a function
+    assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
+    assert find_cycle({"a": {"b"}, "b": set()}) is None
+
+
+def test_no_import_cycle_at_any_level():
+    graph, _ = import_graph()
+    cycle = find_cycle(graph)
+    assert cycle is None, "import cycle: " + " -> ".join(cycle)
+
+
+def test_no_command_imports_another_command():
+    graph, _ = import_graph()
+    offences = [
+        f"{name} imports {target}"
+        for name, targets in sorted(graph.items())
+        if name.startswith("app.commands.")
+        for target in sorted(targets)
+        if target.startswith("app.commands") and target != "app.commands"
+    ]
+    assert offences == []
+
+
+def test_nothing_but_the_entry_point_imports_the_commands():
+    graph, _ = import_graph()
+    offences = [
+        f"{name} imports {target}"
+        for name, targets in sorted(graph.items())
+        if not name.startswith("app.commands") and name != "app.cli"
+        for target in sorted(targets)
+        if target.startswith("app.commands") or target == "app.cli"
+    ]
+    assert offences == []
+
+
+def test_the_domain_packages_keep_to_themselves():
+    _, raw = import_graph()
+
+    def roots(name: str) -> set[str]:
+        return {i.split(".")[0] for i in raw[name]}
+
+    offences = []
+    for name in sorted(raw):
+        top = name.split(".")[0]
+        forbidden = {
+            "reaction": {"app"},
+            "robotaxi": {"app", "reaction", "belief"},
+            "belief": {"app", "reaction", "robotaxi", "torch", "zenoh"},
+        }.get(top, set())
+        offences += [f"{name} imports {r}" for r in sorted(roots(name) & forbidden)]
+    assert offences == []
