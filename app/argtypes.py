@@ -1,11 +1,24 @@
-"""Range-checked argparse types: a bad option value is a usage error (exit 2), never a hang
-(``--step-period inf``) or a silent misuse (``--folds -1``)."""
+"""The command line's parsing plumbing: the project's parser class, and range-checked argparse
+types - a bad option value is a usage error (exit 2), never a hang (``--step-period inf``) or
+a silent misuse (``--folds -1``) - and the one ``--source KIND[:ARG]`` grammar."""
 
 from __future__ import annotations
 
 import argparse
 import math
+import sys
 from collections.abc import Callable
+from dataclasses import dataclass
+
+from app.errors import EXIT_ERROR
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with the project's error line (usage errors exit 2, as argparse's do)."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.print_usage(sys.stderr)
+        self.exit(EXIT_ERROR, f"empathic: error: {self.prog}: {message}\n")
 
 
 def int_in(lo: int | None = None, hi: int | None = None) -> Callable[[str], int]:
@@ -67,3 +80,29 @@ def device(text: str) -> str:
     if t in ("auto", "cpu", "cuda") or (t.startswith("cuda:") and t[5:].isdigit()):
         return t
     raise argparse.ArgumentTypeError(f"{text!r} is not a device: use auto, cpu or cuda[:N]")
+
+
+TIME_SCALE = float_in(0.0, 1000.0, lo_open=True)
+"""``--time-scale X``: the session clock runs X times faster than real time."""
+
+
+@dataclass(frozen=True)
+class Source:
+    """``--source KIND[:ARG]``, split; what the kind and its argument must be is checked by
+    ``reaction.sources.parse_source`` (the reaction node's own rules) before anything runs."""
+
+    kind: str
+    arg: str | None = None
+
+    def __str__(self) -> str:
+        return self.kind if self.arg is None else f"{self.kind}:{self.arg}"
+
+
+def source_arg(text: str) -> Source:
+    """The ``--source KIND[:ARG]`` type of every command that takes one (``online``, ``node
+    reaction``, ``collect``): an empty value is a mistake (an unset shell variable), not the
+    default."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("empty; use sim, flat, replay:FILE.csv, ... (see --help)")
+    kind, sep, arg = text.partition(":")
+    return Source(kind.strip().lower(), arg if sep else None)

@@ -13,6 +13,7 @@ import sys
 import traceback
 from collections.abc import Sequence
 
+from app.argtypes import Parser
 from app.commands import (
     collect,
     dataset,
@@ -28,7 +29,6 @@ from app.commands import (
     train,
 )
 from app.errors import (
-    EXIT_ERROR,
     EXIT_INTERNAL,
     EXIT_INTERRUPTED,
     describe_os_error,
@@ -38,14 +38,6 @@ from app.errors import (
 
 PRIVATE_UMASK = 0o077
 """The umask every command runs under: what it creates is readable by its user only."""
-
-
-class Parser(argparse.ArgumentParser):
-    """argparse with the project's error line (usage errors exit 2, as argparse's do)."""
-
-    def error(self, message: str):  # type: ignore[override]
-        self.print_usage(sys.stderr)
-        self.exit(EXIT_ERROR, f"empathic: error: {self.prog}: {message}\n")
 
 
 def build_parser() -> argparse.ArgumentParser:

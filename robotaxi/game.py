@@ -28,6 +28,7 @@ from robotaxi.env import RobotaxiEnv
 from robotaxi.episode import Episode, episode_seeds
 from robotaxi.level import Heading
 from robotaxi.rules import State, StepResult
+from robotaxi.timing import STUDY_STEP_PERIOD
 from robotaxi.view import PickupEffect, Renderer, advance_effects, fit_cell_px
 
 OnStep = Callable[[StepResult, float], None]
@@ -59,7 +60,7 @@ the step it happened and, fainter, on the next one."""
 
 @dataclass
 class ViewConfig:
-    step_period: float = 0.75  # seconds per step, as in the original GUI; 0 = no animation
+    step_period: float = STUDY_STEP_PERIOD  # seconds per step (original GUI); 0 = no animation
     fps: int = 30
     headless: bool = False
     screenshots: Path | None = None  # folder for step_0000.png (start), step_0001.png, ...

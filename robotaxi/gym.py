@@ -49,9 +49,10 @@ from gymnasium import spaces
 from robotaxi.agents import ranking_rewards
 from robotaxi.env import RobotaxiEnv
 from robotaxi.episode import episode_seeds
-from robotaxi.game import FAST_EFFECT_AGE, DisplayError, ViewConfig
+from robotaxi.game import FAST_EFFECT_AGE, DisplayError
 from robotaxi.level import OBJECT_TYPES, Heading, Level, ObjectType, load_level
 from robotaxi.rules import State, StepResult
+from robotaxi.timing import STUDY_STEP_PERIOD
 from robotaxi.view import PickupEffect, Renderer, advance_effects, fit_cell_px
 
 ENV_ID = "empathic/Robotaxi-v0"
@@ -66,8 +67,6 @@ CHANNELS: tuple[str, ...] = (
 CAR_CHANNEL = 1 + len(OBJECT_TYPES)
 """Index of the first car plane (heading N); heading h is plane ``CAR_CHANNEL + h``."""
 
-STUDY_STEP_PERIOD = ViewConfig().step_period
-"""Seconds per step in the studies' game (0.75): ``render_fps`` is its inverse."""
 
 RewardSource = Mapping[str | ObjectType, float] | Callable[[str], float]
 """What pays the agent: ``{object name: reward}`` or a callable ``name -> reward``."""

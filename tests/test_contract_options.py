@@ -186,7 +186,7 @@ def _ranged_options() -> set[str]:
     import argparse
 
     from app.cli import build_parser
-    from app.commands.online import node_parser
+    from app.live.nodes import node_parser
 
     def ranged(parser: argparse.ArgumentParser, prefix: str):
         for a in parser._actions:

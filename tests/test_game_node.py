@@ -19,8 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.cli import Parser
-from app.commands.online import node_parser
+from app.argtypes import Parser
 from app.errors import CommandError
 from app.live import game_node
 from app.live.bus import BusConfig, free_loopback_port, open_session
@@ -36,6 +35,7 @@ from app.live.game_loop import (
     state_from_step,
     step_from_state,
 )
+from app.live.nodes import node_parser
 from app.live.protocol import Action, Clock, Decoder, End, Event, Keys, Screen, Step, encode
 from robotaxi.agents import PlannerAgent
 from robotaxi.env import RobotaxiEnv

@@ -21,11 +21,11 @@ import numpy as np
 import pytest
 import zenoh
 
-from app.cli import Parser
+from app.argtypes import Parser
 from app.cli import main as cli_main
-from app.commands.online import node_parser
 from app.live import reaction_node
 from app.live.bus import BusConfig, free_loopback_port, open_session
+from app.live.nodes import node_parser
 from app.live.protocol import Clock, Decoder, End, Keys, Screen, Step, Sync, encode
 from reaction.schema import AU_R_COLUMNS
 from reaction.simulator import ReactionModel, draw_participant

@@ -448,8 +448,8 @@ def test_intruders_change_nothing_in_a_session_over_mutual_tls(tmp_path, keys, o
 
 
 def _bus(*argv: str, node: str = "agent"):
-    from app.commands.online import node_parser
     from app.live.bus import bus_config_from_args
+    from app.live.nodes import node_parser
 
     return bus_config_from_args(node_parser(node).parse_args(["--session", "s1", *argv]))
 

@@ -10,13 +10,14 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from app.bridges.timelines import PICKUP_PERIOD, STEP_PERIOD, episode_timeline
+from app.bridges.timelines import episode_timeline
 from reaction.dataset import DatasetWriter
 from reaction.simulator import ANNOTATIONS, ReactionModel, SimulatedParticipant
 from robotaxi.agents import MixedAgent
 from robotaxi.env import RobotaxiEnv
 from robotaxi.episode import rollout
 from robotaxi.level import load_level
+from robotaxi.timing import STAGE1_PICKUP_PERIOD, STAGE1_STEP_PERIOD
 
 
 @dataclass(frozen=True)
@@ -28,8 +29,8 @@ class SimulationConfig:
     pool: int = 6  # distinct behaviour-agent episodes to draw from, as in the study
     seed: int = 0
     level: str = "8x8-blank"
-    step_period: float = STEP_PERIOD
-    pickup_period: float = PICKUP_PERIOD
+    step_period: float = STAGE1_STEP_PERIOD
+    pickup_period: float = STAGE1_PICKUP_PERIOD
     timing_jitter: float = 0.02  # s, uniform, on each step's display time
     clock_offset: tuple[float, float] = (0.5, 3.0)  # camera starts this long before the game
 

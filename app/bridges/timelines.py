@@ -6,11 +6,7 @@ import numpy as np
 
 from reaction.timeline import NearMiss, Step, Timeline
 from robotaxi.episode import Episode
-
-STEP_PERIOD = 0.79
-"""Seconds per step in the stage-1 replays of recorded episodes (thesis)."""
-PICKUP_PERIOD = 1.17
-"""Seconds a pickup step stayed on screen in those replays."""
+from robotaxi.timing import STAGE1_PICKUP_PERIOD, STAGE1_STEP_PERIOD
 
 
 class NearMisses:
@@ -65,8 +61,8 @@ def near_misses(episode: Episode) -> list[tuple[int, str]]:
 
 def episode_timeline(
     episode: Episode,
-    step_period: float = STEP_PERIOD,
-    pickup_period: float = PICKUP_PERIOD,
+    step_period: float = STAGE1_STEP_PERIOD,
+    pickup_period: float = STAGE1_PICKUP_PERIOD,
     clock_offset: float = 0.0,
     jitter: float = 0.0,
     seed: int | None = None,

@@ -16,10 +16,10 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from app.argtypes import POSITIVE_INT, SEED, float_in, int_in
-from app.bridges.timelines import PICKUP_PERIOD, STEP_PERIOD
+from app.argtypes import POSITIVE_INT, SEED, Source, float_in, int_in, source_arg
 from app.errors import EXIT_INTERRUPTED, EXIT_OK, CommandError, warn
 from app.outputs import check_output_dir
+from robotaxi.timing import STAGE1_PICKUP_PERIOD, STAGE1_STEP_PERIOD
 
 _MAX_JSON = 1 << 20  # a payout table or a survey is a few hundred bytes
 
@@ -55,7 +55,8 @@ def register(commands: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--source",
-        default="sim",
+        type=source_arg,
+        default=Source("sim"),
         metavar="KIND[:ARG]",
         help="the reaction source: sim (a simulated participant: rehearsals and tests), flat,"
         " replay:FILE.csv, openface:PATH/TO/FeatureExtraction, camera:N or camera:VIDEO",
@@ -105,10 +106,10 @@ def register(commands: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--step-period",
         type=float_in(0.0, 10.0, lo_open=True),
-        default=STEP_PERIOD,
+        default=STAGE1_STEP_PERIOD,
         metavar="S",
-        help=f"seconds a step shows (default {STEP_PERIOD:g}, the"
-        f" studies' pace; a pickup step shows {PICKUP_PERIOD / STEP_PERIOD:.2f} times"
+        help=f"seconds a step shows (default {STAGE1_STEP_PERIOD:g}, the"
+        f" studies' pace; a pickup step shows {STAGE1_PICKUP_PERIOD / STAGE1_STEP_PERIOD:.2f} times"
         " longer)",
     )
     p.add_argument(
@@ -220,13 +221,13 @@ def _config(args: argparse.Namespace) -> Any:
     try:
         return CollectConfig(
             participant=args.participant,
-            source=args.source,
+            source=str(args.source),
             episodes=episodes,
             recorded=recorded,
             records_dir=args.records,
             mixed_seed=args.mixed_seed,
             step_period=args.step_period,
-            pickup_period=args.step_period * PICKUP_PERIOD / STEP_PERIOD,
+            pickup_period=args.step_period * STAGE1_PICKUP_PERIOD / STAGE1_STEP_PERIOD,
             time_scale=args.time_scale,
             practice_steps=args.practice_steps,
             steps=args.steps,

@@ -24,7 +24,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from app.argtypes import SEED, int_in
+from app.argtypes import SEED, TIME_SCALE, int_in
 from app.errors import EXIT_INTERRUPTED, EXIT_OK, CommandError, warn
 
 MAX_SESSION = 2**63 - 1  # SQLite's largest integer: a session number beyond it cannot exist
@@ -103,8 +103,6 @@ def register(commands: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--live-session", default="replay", metavar="ID", help="--realtime: the zenoh session id"
     )
-    from app.commands.online import TIME_SCALE
-
     p.add_argument(
         "--time-scale",
         type=TIME_SCALE,

@@ -28,8 +28,8 @@ from robotaxi.level import (
     builtin_levels,
     load_level,
 )
+from robotaxi.timing import STUDY_STEP_PERIOD
 
-STUDY_STEP_PERIOD = 0.75
 """Seconds per step in the studies (and in a window by default)."""
 GIF_WIDTH = 480
 """Width in pixels of the saved animation (frames are scaled down to it, never up)."""

@@ -33,6 +33,7 @@ from robotaxi.env import RobotaxiEnv
 from robotaxi.episode import episode_seeds
 from robotaxi.level import OBJECT_TYPES, Heading, Level, ObjectType
 from robotaxi.rules import KEEP, State, StepResult
+from robotaxi.timing import STUDY_STEP_PERIOD
 
 # The protocol numbers headings 0 north, 1 east, 2 south, 3 west. Spelt out rather than taken
 # from ``int(Heading)`` so that a reordering of robotaxi's enum cannot silently change the wire.
@@ -154,7 +155,7 @@ class GameLoop:
         self,
         level: Level,
         steps: int | None = None,
-        period: float = 0.75,
+        period: float = STUDY_STEP_PERIOD,
         seed: int | None = None,
         deadline: float = 1.0,
         *,

@@ -38,7 +38,6 @@ from collections import Counter
 from typing import Any
 
 from app.argtypes import POSITIVE_INT, float_in
-from app.bridges.timelines import PICKUP_PERIOD, STEP_PERIOD
 from app.errors import EXIT_OK, CommandError
 from app.live.bus import LINGER_S, Publishers, bus_config_from_args, open_session
 from app.live.clock import SessionClock
@@ -55,8 +54,8 @@ from app.live.protocol import (
 )
 from app.live.signals import install_stop_signals
 from robotaxi.level import builtin_levels, load_level
+from robotaxi.timing import STAGE1_PICKUP_PERIOD, STAGE1_STEP_PERIOD, STUDY_STEP_PERIOD
 
-STUDY_STEP_PERIOD = 0.75
 """Seconds per step in the studies (session time; real time is this / --time-scale)."""
 
 INBOX_SIZE = 4096
@@ -109,8 +108,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         metavar="SECONDS",
         help="game seconds a step that took an object stays on screen (default: --step-period;"
-        f" the stage-1 replays ran at --step-period {STEP_PERIOD:g} --pickup-period"
-        f" {PICKUP_PERIOD:g})",
+        f" the stage-1 replays ran at --step-period {STAGE1_STEP_PERIOD:g} --pickup-period"
+        f" {STAGE1_PICKUP_PERIOD:g})",
     )
     p.add_argument(
         "--lockstep",

@@ -43,7 +43,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from app.argtypes import NON_NEGATIVE_INT, SEED, float_in
+from app.argtypes import NON_NEGATIVE_INT, SEED, Source, float_in, source_arg
 from app.bridges.timelines import NearMisses
 from app.errors import EXIT_OK
 from app.live.bus import LINGER_S, Publishers, bus_config_from_args, open_session
@@ -78,19 +78,12 @@ _KEEP = 5  # measurements the published offset is the best of
 _POLL = 0.05  # real seconds the loop waits for a message before looking at the stop flag
 
 
-def _source_text(text: str) -> str:
-    """``--source``: an empty value is a mistake (an unset shell variable), not the default."""
-    if not text.strip():
-        raise argparse.ArgumentTypeError("empty; use sim, flat, replay:FILE.csv, ... (see --help)")
-    return text
-
-
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The reaction node's own options (the common ones come from the CLI)."""
     p.add_argument(
         "--source",
-        type=_source_text,
-        default="sim",
+        type=source_arg,
+        default=Source("sim"),
         metavar="KIND[:ARG]",
         help="where frames come from: sim (default: a simulated participant reacting to the"
         " rewards it sees), flat (a simulated participant whose reactions carry no"
@@ -489,7 +482,7 @@ def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
     ``stop``: an event that stops the node as SIGTERM does (for running it in a thread).
     Raises SourceError (exit 2 through the CLI) for a source that cannot run, before the bus
     is opened."""
-    spec = parse_source(args.source)
+    spec = parse_source(str(args.source))
     if not spec.runs_node:
         raise SourceError(
             "--source external: frames come from another program publishing on the session's"

@@ -39,7 +39,6 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from app.bridges.timelines import PICKUP_PERIOD, STEP_PERIOD
 from app.live.clock import OffsetEstimate, SessionClock, estimate_offset
 from reaction.sources import FrameSource, Stimulus
 from reaction.timeline import REWARD_CLASSES
@@ -48,6 +47,7 @@ from robotaxi.env import RobotaxiEnv
 from robotaxi.episode import Episode, rollout
 from robotaxi.level import Level, load_level
 from robotaxi.rules import ACTION_NAMES, State, StepResult
+from robotaxi.timing import STAGE1_PICKUP_PERIOD, STAGE1_STEP_PERIOD
 
 STAGE1_EPISODES: tuple[int, ...] = (2, 37, 41, 31, 30, 46)
 """The ``new_user_study`` episodes stage-1 participants watched (``--recorded`` indexes this)."""
@@ -82,8 +82,8 @@ class CollectConfig:
     recorded: tuple[int, ...] | None = None  # indices into STAGE1_EPISODES
     records_dir: str | None = None
     mixed_seed: int = 0
-    step_period: float = STEP_PERIOD
-    pickup_period: float = PICKUP_PERIOD
+    step_period: float = STAGE1_STEP_PERIOD
+    pickup_period: float = STAGE1_PICKUP_PERIOD
     time_scale: float = 1.0
     practice_steps: int = PRACTICE_STEPS
     steps: int | None = None  # per agent episode; None: the level's limit (200)
