@@ -24,6 +24,7 @@ from app.live import agent_node
 from app.live.bus import BusConfig, Publishers, add_bus_options, free_loopback_port, open_session
 from app.live.game_loop import GameLoop
 from app.live.learner import OnlineLearner
+from app.live.prior import read_prior
 from app.live.protocol import (
     Action,
     BeliefState,
@@ -370,14 +371,14 @@ def test_sigterm_ends_the_node_cleanly(tmp_path):
 
 
 def test_prior_option(tmp_path):
-    np.testing.assert_allclose(agent_node.read_prior("uniform"), np.full(6, 1 / 6))
+    np.testing.assert_allclose(read_prior("uniform"), np.full(6, 1 / 6))
     f = tmp_path / "prior.json"
     f.write_text(json.dumps({"kind": "second_best", "p": 0.9}))
-    probs = agent_node.read_prior(str(f))
+    probs = read_prior(str(f))
     assert probs[HYPOTHESES.index(SECOND_BEST)] == pytest.approx(0.9)
     f.write_text(json.dumps([0.5, 0.1, 0.1, 0.1, 0.1, 0.1]))
-    np.testing.assert_allclose(agent_node.read_prior(str(f)), [0.5, 0.1, 0.1, 0.1, 0.1, 0.1])
-    np.testing.assert_allclose(prior_probs("uniform"), agent_node.read_prior("uniform"))
+    np.testing.assert_allclose(read_prior(str(f)), [0.5, 0.1, 0.1, 0.1, 0.1, 0.1])
+    np.testing.assert_allclose(prior_probs("uniform"), read_prior("uniform"))
     bad = {
         "[0.5, 0.5]": "6 numbers",
         "[0.5, 0.1, 0.1, 0.1, 0.1, 0.2]": "sum to 1",
@@ -391,13 +392,13 @@ def test_prior_option(tmp_path):
     for text, what in bad.items():
         f.write_text(text)
         with pytest.raises(CommandError, match=what) as e:
-            agent_node.read_prior(str(f))
+            read_prior(str(f))
         assert str(e.value).startswith(str(f))
     f.write_text("{not json")
     with pytest.raises(JSONFileError, match=str(f)):
-        agent_node.read_prior(str(f))
+        read_prior(str(f))
     with pytest.raises(JSONFileError, match="no such prior file"):
-        agent_node.read_prior(str(tmp_path / "missing.json"))
+        read_prior(str(tmp_path / "missing.json"))
 
 
 def test_errors_come_before_the_session_opens(tmp_path, monkeypatch):

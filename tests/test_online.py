@@ -709,8 +709,9 @@ def test_the_agent_acts_the_same_whatever_the_participants_side_says(tmp_path):
     once with the participant's side scrambled (random rewards and scores published before
     every step) and once without it: both times the agent answers, predicts and believes
     exactly what the session's agent did. It does not read what it is meant to learn."""
+    from app.live.input_log import INPUTS_FILE
     from app.live.protocol import Screen
-    from app.study.replay import INPUTS_FILE, read_input_log
+    from app.study.replay import read_input_log
 
     out = tmp_path / "session"
     proc = _start(

@@ -16,9 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from app.live.input_log import INPUTS_FILE, InputLog
 from app.study.replay import (
-    INPUTS_FILE,
-    InputLog,
     ReplayError,
     dataset_recordings,
     read_input_log,

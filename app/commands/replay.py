@@ -26,6 +26,7 @@ from typing import Any
 
 from app.argtypes import SEED, TIME_SCALE, int_in
 from app.errors import EXIT_INTERRUPTED, EXIT_OK, CommandError, warn
+from app.live.input_log import TOPICS
 
 MAX_SESSION = 2**63 - 1  # SQLite's largest integer: a session number beyond it cannot exist
 SESSION_NUMBER = int_in(1, MAX_SESSION)
@@ -219,7 +220,7 @@ def _messages(store: Any, episode_id: int, where: str) -> list[tuple[str, bytes,
         raise rp.ReplayError(f"{where}: a stored agent message is damaged ({e})") from None
     for i, (topic, payload, wall) in enumerate(rows):
         ok = (
-            topic in rp.TOPICS
+            topic in TOPICS
             and isinstance(payload, bytes)
             and isinstance(wall, int | float)
             and not isinstance(wall, bool)
@@ -234,7 +235,7 @@ def _messages(store: Any, episode_id: int, where: str) -> list[tuple[str, bytes,
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.live.agent_node import read_prior
+    from app.live.prior import read_prior
     from app.outputs import check_output_dir
     from app.study import replay as rp
     from reaction.mapping import is_default_name, load_model

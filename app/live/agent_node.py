@@ -31,7 +31,6 @@ import argparse
 import contextlib
 import dataclasses
 import itertools
-import math
 import queue
 import sys
 import threading
@@ -40,17 +39,14 @@ from collections import Counter
 from pathlib import Path
 from typing import Any, TextIO
 
-import numpy as np
-
 from app.argtypes import float_in
-from app.errors import EXIT_VERDICT, CommandError
+from app.errors import EXIT_VERDICT
 from app.live.bus import LINGER_S, BusConfig, Publishers, bus_config_from_args, open_session
 from app.live.learner import POLICIES, OnlineLearner
+from app.live.prior import read_prior
 from app.live.protocol import BeliefState, Keys, Prediction, Step, Sync, drops_line, encode
 from app.live.signals import install_stop_signals
-from belief import N_HYPOTHESES, PRIOR_KINDS, check_distribution, prior_probs
 from reaction.events import ANCHOR_RULES
-from reaction.jsonfile import read_json
 
 NAME = "agent"
 SUBSCRIBED: tuple[str, ...] = ("step", "frames", "offset", "sync", "end")
@@ -130,44 +126,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--force", action="store_true", help="replace an existing --record-inputs FILE")
 
 
-def read_prior(text: str) -> np.ndarray:
-    """``--prior``: ``uniform``, or a JSON file with 6 probabilities (``belief.HYPOTHESES``
-    order) or ``{"kind": K, "p": P}`` (K one of belief.PRIOR_KINDS). Errors name the file."""
-    if text == "uniform":
-        return prior_probs("uniform")
-    path = Path(text)
-    data = read_json(path, "prior file")  # JSONFileError: "<file>: <what>"
-    if isinstance(data, list):
-        if len(data) != N_HYPOTHESES or not all(_is_number(x) for x in data):
-            raise CommandError(path, f"a prior list must hold {N_HYPOTHESES} numbers")
-        try:
-            return check_distribution(data, N_HYPOTHESES, "the prior")
-        except ValueError as e:
-            raise CommandError(path, str(e)) from None
-    if isinstance(data, dict):
-        unknown = sorted(set(data) - {"kind", "p"})
-        if unknown or "kind" not in data:
-            raise CommandError(
-                path, f'a prior object is {{"kind": K, "p": P}}; got keys {sorted(data)}'
-            )
-        kind, p = data["kind"], data.get("p")
-        if not isinstance(kind, str) or kind not in PRIOR_KINDS:
-            raise CommandError(path, f"prior kind {kind!r}: expected one of {list(PRIOR_KINDS)}")
-        if p is not None and not _is_number(p):
-            raise CommandError(path, f"prior mass p must be a number in [0, 1], got {p!r}")
-        try:
-            return prior_probs(kind, p)
-        except ValueError as e:
-            raise CommandError(path, str(e)) from None
-    raise CommandError(
-        path, f'expected a list of {N_HYPOTHESES} probabilities or {{"kind": K, "p": P}}'
-    )
-
-
-def _is_number(x: Any) -> bool:
-    return not isinstance(x, bool) and isinstance(x, int | float) and math.isfinite(x)
-
-
 def run(args: argparse.Namespace) -> int:
     """Run the agent until the game's End (or SIGTERM/SIGINT); 0 on a clean end."""
     from reaction.mapping import load_model  # torch: imported when the node runs
@@ -209,7 +167,7 @@ def run(args: argparse.Namespace) -> int:
     gc.freeze()
     if getattr(args, "record_inputs", None) is None:
         return node.run()
-    from app.study.replay import InputLog
+    from app.live.input_log import InputLog
 
     node.inputs = InputLog(args.record_inputs, replace=getattr(args, "force", False))
     try:

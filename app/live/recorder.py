@@ -97,7 +97,7 @@ SESSION_FILES: tuple[str, ...] = (
     "belief.csv",
     "events.log",
     "session.rrd",
-    "agent_inputs.bin",  # with --store: the agent's input log (app.study.replay.INPUTS_FILE)
+    "agent_inputs.bin",  # with --store: the agent's input log (app.live.input_log.INPUTS_FILE)
 )
 
 

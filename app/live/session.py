@@ -39,6 +39,7 @@ from app.live.nodes import (
     options_of,
     versions,
 )
+from app.live.prior import read_prior
 
 START_TIMEOUT = 120.0  # real seconds for the agent and reaction nodes to come up (torch import)
 
@@ -124,7 +125,7 @@ def _check_model(spec: str) -> Path | None:
 
 def _check_prior(spec: str) -> Path | None:
     """The agent's own reading of ``--prior``; returns the prior file, if one."""
-    node_module("agent").read_prior(spec)  # raises a known error naming the file
+    read_prior(spec)  # raises a known error naming the file
     return None if spec == "uniform" else Path(spec)
 
 
@@ -257,7 +258,7 @@ def plan_session(args: argparse.Namespace) -> Plan:
         if check is not None:  # a node's own checks of its options, if it has any
             check(ns)
         if name == "agent" and getattr(args, "store", None) is not None:
-            from app.study.replay import INPUTS_FILE
+            from app.live.input_log import INPUTS_FILE
 
             argv += ["--record-inputs", str(out / INPUTS_FILE)]
             if args.force:  # checked above as one of the session folder's files

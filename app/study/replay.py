@@ -31,15 +31,23 @@ import csv
 import io
 import json
 import math
-import struct
 import time
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, BinaryIO
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from app.live.input_log import (
+    INPUTS_FILE,
+    INPUTS_HEADER,
+    INPUTS_MAGIC,
+    INPUTS_VERSION,
+    RECORD,
+    TOPIC_OF_CODE,
+)
+from app.live.prior import read_prior
 from app.live.protocol import VERSION as PROTOCOL_VERSION
 from belief import HYPOTHESES, Belief, Hypothesis, choose_ranking, kendall_tau
 from reaction.events import DROP_REASONS, Anchors, EventScorer, check_anchors
@@ -56,69 +64,6 @@ class ReplayError(ValueError):
 
 
 # --- the agent's input log -------------------------------------------------------------------
-
-INPUTS_FILE = "agent_inputs.bin"
-"""The agent node's input log in a session folder (``--record-inputs``)."""
-INPUTS_MAGIC = b"EMPI"
-INPUTS_VERSION = 2  # 2: protocol version 2's messages, with the lockstep decisions marked
-_INPUTS_HEADER = struct.Struct("<4sH")  # magic, version
-_RECORD = struct.Struct("<BId")  # topic code, payload length, arrival wall time
-TOPICS: tuple[str, ...] = ("step", "event", "frames", "offset", "end", "sync", "decide")
-"""The topics of the log; ``decide`` (payload ``{"step": k}``) marks where a lockstep agent
-answered step ``k``, which it does once the frame source's sync has come."""
-_CODE = {t: i + 1 for i, t in enumerate(TOPICS)}
-_TOPIC = {i + 1: t for i, t in enumerate(TOPICS)}
-
-
-class InputLog:
-    """Appends the messages an agent consumed to a file, in its order: one ``write`` per
-    message on an unbuffered file, so a killed agent leaves every message it had consumed
-    (the kernel holds what was written). Layout: ``EMPI``, version (uint16), then per message
-    topic code (uint8), payload length (uint32), wall time (float64), the raw payload."""
-
-    def __init__(self, path: str | Path, *, replace: bool = False) -> None:
-        self.path = Path(path)
-        self._f: BinaryIO | None = _open_new_log(self.path, replace)
-        self._f.write(_INPUTS_HEADER.pack(INPUTS_MAGIC, INPUTS_VERSION))
-        self.count = 0
-
-    def __call__(self, topic: str, payload: bytes, wall: float | None = None) -> None:
-        if self._f is None:
-            return
-        wall = time.time() if wall is None else wall
-        self._f.write(_RECORD.pack(_CODE[topic], len(payload), wall) + bytes(payload))
-        self.count += 1
-
-    def close(self) -> None:
-        if self._f is not None:
-            self._f.close()
-            self._f = None
-
-
-def _open_new_log(path: Path, replace: bool) -> BinaryIO:
-    """A growing log cannot be written atomically: it is created new instead (O_EXCL, which
-    also refuses any symlink, dangling or not, a FIFO and a device). ``replace``: an existing
-    regular file (only that) is removed first. Raises CommandError naming the file."""
-    import os
-
-    from app.errors import CommandError
-    from app.outputs import check_output
-
-    if replace:
-        check_output(path, force=True, what="input log")  # a regular file, if anything
-        path.unlink(missing_ok=True)
-    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
-    try:
-        fd = os.open(path, flags, 0o644)
-    except FileExistsError:
-        if path.is_symlink() or (path.exists() and not path.is_file()):
-            raise CommandError(
-                path, "the input log is a symbolic link, FIFO or device; refusing to write it"
-            ) from None
-        raise CommandError(path, "the input log exists; use --force to replace it") from None
-    except OSError as e:
-        raise CommandError(path, f"cannot create the input log ({e.strerror})") from None
-    return os.fdopen(fd, "wb", buffering=0)
 
 
 def messages_protocol(messages: Sequence[tuple[str, bytes, float]]) -> int | None:
@@ -146,9 +91,9 @@ def read_input_log(path: str | Path) -> list[tuple[str, bytes, float]]:
         raise ReplayError(f"{p}: is a folder, not an agent input log") from None
     except OSError as e:
         raise ReplayError(f"{p}: cannot be read ({e.strerror or e})") from None
-    if len(data) < _INPUTS_HEADER.size:
+    if len(data) < INPUTS_HEADER.size:
         raise ReplayError(f"{p}: not an agent input log (too short)")
-    magic, version = _INPUTS_HEADER.unpack_from(data)
+    magic, version = INPUTS_HEADER.unpack_from(data)
     if magic != INPUTS_MAGIC:
         raise ReplayError(f"{p}: not an agent input log (no {INPUTS_MAGIC.decode()} header)")
     if version != INPUTS_VERSION:
@@ -156,15 +101,15 @@ def read_input_log(path: str | Path) -> list[tuple[str, bytes, float]]:
         raise ReplayError(
             f"{p}: agent input log version {version}{old}; this reads {INPUTS_VERSION}"
         )
-    out, at = [], _INPUTS_HEADER.size
-    while at + _RECORD.size <= len(data):
-        code, n, wall = _RECORD.unpack_from(data, at)
-        if code not in _TOPIC or not math.isfinite(wall):
+    out, at = [], INPUTS_HEADER.size
+    while at + RECORD.size <= len(data):
+        code, n, wall = RECORD.unpack_from(data, at)
+        if code not in TOPIC_OF_CODE or not math.isfinite(wall):
             raise ReplayError(f"{p}: byte {at}: not a message record (corrupt log)")
-        if at + _RECORD.size + n > len(data):
+        if at + RECORD.size + n > len(data):
             break  # the last record, cut short
-        start = at + _RECORD.size
-        out.append((_TOPIC[code], data[start : start + n], wall))
+        start = at + RECORD.size
+        out.append((TOPIC_OF_CODE[code], data[start : start + n], wall))
         at = start + n
     return out
 
@@ -682,8 +627,6 @@ def session_folder_settings(folder: Path) -> AgentSettings:
 def settings_from_agent_options(agent: dict[str, Any], source: str | Path) -> AgentSettings:
     """:class:`AgentSettings` from the agent node's parsed options (its prior read as the
     agent reads it: a prior file must still be there, or be passed as ``--prior``)."""
-    from app.live.agent_node import read_prior
-
     prior = read_prior(str(agent.get("prior", "uniform")))
     return AgentSettings.from_dict(
         {
@@ -951,7 +894,6 @@ __all__ = [
     "BeliefPoint",
     "EpisodeReplay",
     "EventResult",
-    "InputLog",
     "Recording",
     "ReplayError",
     "csv_recording",
