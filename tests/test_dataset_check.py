@@ -6,7 +6,7 @@ session's ``tiny_dataset`` (4 simulated participants x 3 episodes of the behavio
 with episodes cut to their first steps and a 10 fps camera, so that 60 rows read in seconds.
 Expectations: ``dataset check`` exits 1 (2 when the folder cannot be read as a dataset at
 all) and prints the problem; where loading is what should refuse,
-``app.commands.train.load_dataset`` raises a known error (the CLI prints it as one line, exit 2)
+``app.offline.training.load_dataset`` raises a known error (the CLI prints it as one line, exit 2)
 instead of handing garbage to training.
 """
 
@@ -20,8 +20,8 @@ from pathlib import Path
 import pytest
 
 from app.bridges.timelines import episode_timeline
-from app.commands.train import load_dataset
 from app.errors import is_known_error
+from app.offline.training import load_dataset
 from reaction.dataset import Dataset, DatasetWriter, check_dataset
 from reaction.features import FeatureConfig
 from reaction.simulator import ANNOTATIONS, ReactionModel, SimulatedParticipant

@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 import torch
 
-from app.commands.train import PINNED_ENV, pinned_environment
 from app.live.supervisor import pid_alive
+from app.offline.pinned import PINNED_ENV, pinned_environment
 from reaction.features import FeatureConfig
 from reaction.mapping import (
     FeatureMismatchError,

@@ -8,7 +8,6 @@ import sqlite3
 
 import pytest
 
-from app.commands.study import read_payout_table
 from app.errors import CommandError
 from app.study.payout import (
     ROBOTAXI,
@@ -17,6 +16,7 @@ from app.study.payout import (
     PayoutTable,
     episode_entries,
     parse_table,
+    read_payout_table,
     start_entry,
     statement,
     total,

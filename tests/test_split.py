@@ -8,7 +8,8 @@ import json
 import pytest
 
 from app.bridges.stage1 import SimulationConfig, simulate_dataset
-from app.commands.train import evaluation_holdout, load_dataset
+from app.offline.holdout import evaluation_holdout
+from app.offline.training import load_dataset
 from reaction.dataset import Dataset
 from reaction.features import FeatureConfig
 from reaction.mapping import load_model

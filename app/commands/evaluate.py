@@ -10,8 +10,9 @@ from pathlib import Path
 from typing import Any
 
 from app.argtypes import SEED, float_in, int_in
-from app.commands.train import evaluation_holdout, load_dataset, train_model
 from app.errors import CommandError
+from app.offline.holdout import evaluation_holdout
+from app.offline.training import load_dataset, train_model
 from app.outputs import check_output_dir, write_bytes, write_text
 
 EVALUATE_FILES = (
@@ -367,7 +368,7 @@ def _ablation_plan(args: argparse.Namespace, model, holdout: dict[str, str]) -> 
     """What the ablations retrain with, read from the model's training record and checked
     before any work: its settings and hyper-parameters (errors name the model file) and its
     split, which must be the one evaluated here."""
-    from app.commands.train import model_split
+    from app.offline.holdout import model_split
     from reaction.search import check_params
     from reaction.training import TrainConfig
 

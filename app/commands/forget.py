@@ -8,8 +8,8 @@ import os
 import stat
 from pathlib import Path
 
-from app.commands.study import STORE_NOTE
 from app.errors import EXIT_VERDICT, CommandError
+from app.study.store import STORE_NOTE
 
 NOT_RECORDED = (
     "exports (`empathic export`: DATASET/<id>/), replays (`empathic replay --out`), datasets"

@@ -313,7 +313,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _trained_labels(args: argparse.Namespace, model: Any) -> set[str]:
     """'participant/episode' labels of the dataset's episodes the mapping trained on."""
-    from app.commands.train import trained_episodes
+    from app.offline.holdout import trained_episodes
     from reaction.dataset import Dataset
 
     return {f"{p}/{e}" for p, e in trained_episodes(model, Dataset.open(args.source))}

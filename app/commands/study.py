@@ -4,15 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from pathlib import Path
 
 from app.errors import CommandError
-
-STORE_NOTE = (
-    "STORE is a session store written by collect or online (SQLite; docs/store.md). A missing,"
-    " corrupt or foreign file, or one from a newer empathic, is an error (exit 2)."
-)
+from app.study.store import STORE_NOTE
 
 
 def register(commands: argparse._SubParsersAction) -> None:
@@ -48,22 +43,6 @@ def register(commands: argparse._SubParsersAction) -> None:
     exp.add_argument("paths", nargs="+", type=Path, metavar="STORE... OUT", help="stores, then OUT")
     exp.add_argument("--force", action="store_true", help="write into a non-empty OUT")
     exp.set_defaults(run=_export)
-
-
-def read_payout_table(path: str | os.PathLike[str]):
-    """The payout table in the JSON file ``path`` (``--payout FILE``), or CommandError."""
-    from app.study.payout import parse_table
-
-    p = Path(path)
-    if p.is_dir():
-        raise CommandError(p, "is a folder, not a payout table (a JSON file)")
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise CommandError(p, "no such payout table") from None
-    except UnicodeDecodeError:
-        raise CommandError(p, "not a payout table (not UTF-8 text)") from None
-    return parse_table(text, str(p))
 
 
 def _payout(args: argparse.Namespace) -> int:

@@ -11,28 +11,19 @@ writes it beside the model (``MODEL.split.json``); ``search`` keeps its own in
 from __future__ import annotations
 
 import argparse
-import codecs
 import contextlib
 import json
 import math
-import os
 import signal
-import sqlite3
-import subprocess
-import sys
-import tempfile
-import threading
-from collections.abc import Mapping
-from dataclasses import replace
-from datetime import UTC, datetime
-from importlib import metadata as importlib_metadata
 from pathlib import Path
-from typing import Any, TextIO
-
-from tqdm import tqdm
+from typing import Any
 
 from app.argtypes import NON_NEGATIVE_INT, POSITIVE_INT, SEED, device, float_in, int_in
 from app.errors import CommandError, warn
+from app.offline.holdout import load_split
+from app.offline.pinned import build_in_pinned_process, check_pinned
+from app.offline.search_storage import check_storage
+from app.offline.training import build_default, load_dataset, train_model, training_error
 from app.outputs import check_output, check_output_dir, sidecar, write_text
 
 SPLIT_HELP = (
@@ -213,7 +204,7 @@ def register(commands: argparse._SubParsersAction) -> None:
         help="cpu (default: reproducible); another device gives other weights",
     )
     build.add_argument("--force", action="store_true", help="replace existing outputs")
-    # set by the command for the child process it starts (see _build_in_pinned_process)
+    # set by the command for the child process it starts (app.offline.pinned)
     build.add_argument("--pinned-child", action="store_true", help=argparse.SUPPRESS)
     build.set_defaults(run=_build_default)
 
@@ -276,32 +267,6 @@ def _check_device(name: str) -> None:
     pick_device(name)  # DeviceError ("--device X: ...") before any work
 
 
-def load_dataset(root: Path, features):
-    """(Dataset, episode data) of a dataset folder; warns when it is marked incomplete."""
-    from reaction.dataset import Dataset
-    from reaction.training import load_episodes
-
-    dataset = Dataset.open(root)
-    if not dataset.complete:
-        warn(
-            f"{root}: the dataset is marked incomplete (an interrupted recording or"
-            " simulation?); run 'empathic dataset check' on it"
-        )
-    data = load_episodes(
-        dataset,
-        features,
-        progress=lambda it: tqdm(it, desc="features", unit="episode", leave=False),
-    )
-    return dataset, data
-
-
-def _version() -> str:
-    try:
-        return importlib_metadata.version("empathic")
-    except importlib_metadata.PackageNotFoundError:
-        return "unknown"
-
-
 def _read_params(path: Path) -> tuple[dict[str, Any], dict[str, Any] | None]:
     """(hyper-parameters, the search's split or None) of a best_params.json."""
     from reaction.jsonfile import read_json
@@ -342,138 +307,6 @@ def _params_from_args(args: argparse.Namespace) -> tuple[dict[str, Any], dict[st
         raise CommandError(args.params or "options", str(e)) from None
 
 
-def _training_error(root: Path, e: Exception) -> CommandError:
-    """A training-side error (which names no file) as a known error about the dataset."""
-    text = str(e)
-    return CommandError(root, text[len(f"{root}: ") :] if text.startswith(f"{root}: ") else text)
-
-
-def train_model(
-    root: Path,
-    params: dict[str, Any],
-    train_overrides: dict[str, Any],
-    split_seed: int = 0,
-    no_aux: bool = False,
-    cv: bool = False,
-    folds: int | None = None,
-    label: str | None = None,
-    split=None,
-    split_source: str | None = None,
-    runs: int = 1,
-    ensemble: bool = False,
-    calibrate: bool = False,
-):
-    """Train the final model on a dataset; returns (model, episode data).
-
-    ``split`` (a :class:`reaction.split.Split`) decides the holdout; without it a new split
-    of the dataset is drawn with ``split_seed``. The model's metadata carries the split.
-    ``runs``, ``ensemble`` and ``calibrate``: see :func:`reaction.training.train_runs`."""
-    import torch
-
-    from reaction.features import FeatureConfig
-    from reaction.mapping import MAX_PARAMETERS
-    from reaction.search import ParamsError, apply_params
-    from reaction.split import SplitError, dataset_fingerprints, split_for_dataset
-    from reaction.training import (
-        TrainConfig,
-        TrainingError,
-        cross_validate,
-        episodes_by_participant,
-        participant_folds,
-        train_runs,
-    )
-
-    try:
-        base_train = TrainConfig(**train_overrides)
-    except ValueError as e:
-        raise CommandError("options", str(e)) from None
-    dataset, data = load_dataset(root, FeatureConfig())
-    try:
-        features, mapping, config = apply_params(params, FeatureConfig(), base_train, data)
-    except ParamsError as e:
-        raise CommandError("hyper-parameters", str(e)) from None
-    if no_aux:
-        mapping = replace(mapping, aux_per_frame=0)
-        config = replace(config, lambda2=0.0)
-    episodes = episodes_by_participant(data)
-    if split is None:
-        try:
-            split = split_for_dataset(dataset, episodes, split_seed)
-        except SplitError as e:  # "participant P01: 1 episode(s) ..."
-            raise _training_error(root, e) from None
-        split_source = split_source or f"new (seed {split_seed})"
-    holdout = split.holdout_for(episodes, split_source or root)  # SplitError names its source
-    fingerprint, participant_prints = dataset_fingerprints(dataset)
-    if ensemble and mapping.n_parameters * runs > MAX_PARAMETERS:
-        raise CommandError(
-            "--runs",
-            f"an ensemble of {runs} networks of {mapping.n_parameters:,} parameters has"
-            f" {mapping.n_parameters * runs:,}; at most {MAX_PARAMETERS:,} are allowed",
-        )
-    # one bar over every run's epochs: a run that stops early jumps to the next run's start
-    bar = tqdm(total=runs * config.max_epochs, desc="training", unit="epoch", leave=False)
-    if runs > 1:
-        bar.set_postfix_str(f"run 1/{runs}")
-
-    def tick(run: int, epoch: int) -> None:
-        if runs > 1 and epoch == 1:
-            bar.set_postfix_str(f"run {run + 1}/{runs}", refresh=False)
-        bar.update(run * config.max_epochs + epoch - bar.n)
-
-    try:
-        trained = train_runs(
-            data, features, mapping, config, holdout, runs, ensemble, calibrate, tick
-        )
-    except TrainingError as e:
-        raise _training_error(root, e) from None
-    finally:
-        bar.close()
-    model, result, parts = trained.model, trained.results[0], trained.split
-    simulated = bool(dataset.info.get("simulated"))
-    model.metadata = {
-        "trained_on": label or ("SIMULATED participants" if simulated else "recorded participants"),
-        "dataset": {
-            "path": str(root),
-            "name": dataset.info.get("name"),
-            "fingerprint": fingerprint,
-            "participant_fingerprints": participant_prints,
-            "simulated": simulated,
-            "participants": len(dataset.participants),
-        },
-        "split_seed": split.seed,
-        "split_source": split_source,
-        "split_file": split.to_dict(),
-        "split": parts,
-        "history_columns": {
-            "train_loss": "the three-part training loss, mean over the epoch's batches",
-            "test_ce": "cross-entropy on the early-stopping split (the test halves), which"
-            " chose the epoch kept; not the holdout",
-        },
-        "params": params,
-        "train_config": config.to_dict(),
-        "history": result.history,  # run 0's
-        "best_epoch": result.best_epoch,
-        "seconds": round(sum(r.seconds for r in trained.results), 1),
-        "runs": trained.runs,
-        "created": datetime.now(UTC).isoformat(timespec="seconds"),
-        "versions": {"empathic": _version(), "torch": str(torch.__version__)},
-    }
-    if trained.calibration is not None:
-        model.metadata["calibration"] = trained.calibration
-    if cv:
-        try:
-            fold_list = participant_folds(episodes, holdout, config.seed)
-            fold_list = fold_list[:folds] if folds else fold_list
-            fbar = tqdm(total=len(fold_list), desc="folds", unit="fold", leave=False)
-            model.metadata["cv"] = cross_validate(
-                data, features, mapping, config, holdout, fold_list, lambda i, loss: fbar.update()
-            )
-            fbar.close()
-        except TrainingError as e:
-            raise _training_error(root, e) from None
-    return model, data
-
-
 def _summary(model) -> str:
     summary = {
         "feature_config": model.features.to_dict(),
@@ -498,18 +331,12 @@ def _check_model_outputs(out: Path, inputs: list, force: bool, split_too: bool =
         check_output(sidecar(out, "split.json"), inputs=inputs, force=force, what="split file")
 
 
-def _load_split(path: Path):
-    from reaction.split import Split
-
-    return Split.load(path)  # SplitError / JSONFileError name the file
-
-
 def _split(args: argparse.Namespace) -> int:
     from reaction.dataset import Dataset
     from reaction.split import Split, dataset_fingerprints
 
     check_output(args.out, inputs=[args.dataset, args.extend], force=args.force, what="split file")
-    old = _load_split(args.extend) if args.extend is not None else None
+    old = load_split(args.extend) if args.extend is not None else None
     dataset = Dataset.open(args.dataset)
     if not dataset.complete:
         warn(f"{args.dataset}: the dataset is marked incomplete")
@@ -521,7 +348,7 @@ def _split(args: argparse.Namespace) -> int:
         else:
             split, added = old.extend(episodes, fingerprint, prints)
     except ValueError as e:  # "participant P01: 1 episode(s) ..."
-        raise _training_error(args.dataset, e) from None
+        raise training_error(args.dataset, e) from None
     if old is not None:
         split.holdout_for(episodes, args.extend)  # every kept holdout must still exist
     write_text(args.out, split.to_json())
@@ -541,7 +368,7 @@ def _train(args: argparse.Namespace) -> int:
     params, params_split = _params_from_args(args)
     split, source = None, None
     if args.split is not None:
-        split, source = _load_split(args.split), str(args.split)
+        split, source = load_split(args.split), str(args.split)
         if params_split is not None and Split.from_dict(params_split, args.params) != split:
             raise CommandError(
                 args.split, f"not the split of the search in {args.params}; give one of them"
@@ -646,11 +473,17 @@ def _search(args: argparse.Namespace) -> int:
     check_output_dir(out, [], inputs=[args.dataset, args.split], force=args.force or resuming)
     check_output(best_path, inputs=[args.dataset, args.split], force=args.force or same_study)
     storage = args.storage or f"sqlite:///{(out / 'search.db').as_posix()}"
-    _check_storage(storage, args, explicit=args.storage is not None)
+    check_storage(
+        storage,
+        dataset=args.dataset,
+        split=args.split,
+        out=args.out,
+        explicit=args.storage is not None,
+    )
     if args.split is None and split_path.exists():
-        split, source, write_split = _load_split(split_path), str(split_path), False
+        split, source, write_split = load_split(split_path), str(split_path), False
     elif args.split is not None:
-        split, source, write_split = _load_split(args.split), str(args.split), False
+        split, source, write_split = load_split(args.split), str(args.split), False
     else:
         split, source, write_split = None, str(split_path), True
         check_output(split_path, inputs=[args.dataset], what="split file")
@@ -661,7 +494,7 @@ def _search(args: argparse.Namespace) -> int:
         try:
             split = split_for_dataset(dataset, episodes, args.split_seed)
         except SplitError as e:
-            raise _training_error(args.dataset, e) from None
+            raise training_error(args.dataset, e) from None
     holdout = split.holdout_for(episodes, source)
     try:
         train = TrainConfig(max_epochs=args.max_epochs, seed=args.seed, device=args.device)
@@ -689,7 +522,7 @@ def _search(args: argparse.Namespace) -> int:
             split=split_dict,
         )
     except TrainingError as e:
-        raise _training_error(args.dataset, e) from None
+        raise training_error(args.dataset, e) from None
     finally:
         # a storage that could not be opened (or a search stopped before its first trial)
         # leaves no empty --out folder behind (rmdir fails on a folder with anything in it)
@@ -711,178 +544,6 @@ def _search(args: argparse.Namespace) -> int:
     print(f"  split: {source}")
     print(f"  next: empathic train {args.dataset} --params {best_path} --out model.pt")
     return 0
-
-
-def _record_error(what: str, source: Any = None) -> ValueError:
-    """A model whose recorded split cannot be read: scoring it would risk the episodes it
-    trained on, so it is refused. The error names ``source`` (the model file) when known; else
-    it is the error ``evaluate`` reports under the model file's name."""
-    from app.bridges.evaluation import BaselineSplitError
-    from reaction.split import SplitError
-
-    what = f"the model's recorded split cannot be read: {what}"
-    return SplitError(f"{source}: {what}") if source is not None else BaselineSplitError(what)
-
-
-SQLITE_MAGIC = b"SQLite format 3\x00"
-OPTUNA_TABLES = {"studies", "version_info"}  # an Optuna storage has these
-
-
-def sqlite_file(url: str) -> Path | None:
-    """The database file of a SQLite URL (SQLAlchemy's ``sqlite:///relative`` or
-    ``sqlite:////absolute``); None for another database or an in-memory one."""
-    scheme, sep, rest = url.partition("://")
-    if not sep or scheme.split("+")[0].lower() != "sqlite" or not rest.startswith("/"):
-        return None
-    name = rest[1:].split("?")[0]
-    return None if name in ("", ":memory:") else Path(name)
-
-
-def _check_storage(storage: str, args: argparse.Namespace, explicit: bool) -> None:
-    """A SQLite storage is an output like any other (it is written): not an input, nor inside
-    one, not a link, FIFO or device, not a file of the search folder. An existing one is
-    resumed, so it may exist - when it is a search storage (Optuna's), or an empty file."""
-    path = sqlite_file(storage)
-    if path is None:  # a server's database (postgresql://...): nothing on this disk to check
-        return
-    what = "search storage"
-    check_output(path, inputs=[args.dataset, args.split], force=True, what=what)
-    out = args.out
-    for other in (out / "best_params.json", out / "split.json"):
-        if path.resolve() == other.resolve():
-            raise CommandError(path, f"the {what} would be overwritten by {other}; choose another")
-    if explicit and not path.parent.is_dir():  # SQLite creates the file, never its folder
-        raise CommandError(
-            path, f"cannot open the study storage: folder {path.parent} does not exist"
-        )
-    if not path.exists() or path.stat().st_size == 0:
-        return
-    with open(path, "rb") as f:  # a regular file (checked above): reading cannot block
-        magic = f.read(len(SQLITE_MAGIC))
-    if magic != SQLITE_MAGIC:
-        raise CommandError(path, f"the {what} exists and is not a SQLite database; not touching it")
-    try:
-        con = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
-        try:
-            tables = {
-                r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")
-            }
-        finally:
-            con.close()
-    except sqlite3.Error as e:
-        raise CommandError(path, f"the {what} cannot be read ({e})") from None
-    if tables and not tables >= OPTUNA_TABLES:
-        raise CommandError(
-            path,
-            f"the {what} is another program's SQLite database, not a search's; not touching it",
-        )
-
-
-def _trained_episodes(meta: dict[str, Any]) -> dict[str, set[str]]:
-    """participant -> the episodes the model's final training read (trained or early-stopped).
-    The record's shape was checked when the model was loaded (``metadata_problem``)."""
-    out: dict[str, set[str]] = {}
-    parts = meta.get("split", {})
-    for key in ("train", "test"):
-        for row in parts.get(key, []):
-            out.setdefault(row[0], set()).add(row[1])
-    return out
-
-
-def model_split(meta: dict[str, Any], source: Any = None):
-    """The split a model was trained with (its ``split_file``, or for models made before split
-    files existed, its recorded holdout and seed); None when it records none. A split file
-    that is there but cannot be read is an error (see :func:`_record_error`), never None."""
-    from reaction.split import Split, SplitError
-
-    if meta.get("split_file") is not None:
-        try:
-            return Split.from_dict(meta["split_file"], "'split_file'")
-        except SplitError as e:
-            raise _record_error(str(e), source) from None
-    holdout = meta.get("split", {}).get("holdout")
-    if holdout is None:
-        return None
-    seed = meta.get("split_seed", 0)  # the seed of the first models' splits
-    return Split(seed, dict(holdout), meta.get("dataset", {}).get("fingerprint"))
-
-
-def _same_participants(meta: dict[str, Any], dataset: Any, participants: Any) -> set[str]:
-    """The participants of ``dataset`` whose data is the model's own training data: the same
-    participant fingerprint, or (for models that record only one) the same dataset's."""
-    from reaction.split import dataset_fingerprints
-
-    ds = meta.get("dataset", {})
-    fingerprint, prints = dataset_fingerprints(dataset)
-    trained_prints = ds.get("participant_fingerprints")
-    if trained_prints is not None:
-        return {p for p in participants if p in prints and trained_prints.get(p) == prints[p]}
-    if ds.get("fingerprint") == fingerprint:
-        return set(participants)
-    return set()
-
-
-def trained_episodes(model: Any, dataset: Any) -> set[tuple[str, str]]:
-    """(participant, episode) of ``dataset`` that the model trained or early-stopped on:
-    scoring them would flatter it."""
-    meta = model.metadata if isinstance(model.metadata, dict) else {}
-    pids = [p.id for p in dataset.participants]
-    same = _same_participants(meta, dataset, pids)
-    trained = _trained_episodes(meta)
-    return {(p, e) for p, eps in trained.items() if p in same for e in eps}
-
-
-def evaluation_holdout(model, dataset, data, split=None) -> tuple[dict[str, str], str]:
-    """The episode to score for every participant of ``data``, and a phrase saying which.
-
-    The holdout comes from ``split`` when given (a Split, or a split file's path), else from
-    the split the model carries: a recorded entry is never recomputed. A participant the
-    model's split lacks (one the model never saw) gets the split rule's episode. Refused
-    (SplitError naming the dataset): any episode to score that the model trained on or
-    early-stopped on - which is known for participants whose data is the model's own
-    training data (same participant fingerprint, or the same dataset fingerprint)."""
-    from reaction.split import Split, SplitError, holdout_episode
-    from reaction.training import episodes_by_participant
-
-    meta = model.metadata if isinstance(model.metadata, dict) else {}
-    episodes = episodes_by_participant(data)
-    recorded = model_split(meta)
-    source = "the given split"
-    if split is not None and not isinstance(split, Split):
-        split, source = _load_split(Path(split)), str(split)
-    if split is not None:
-        holdout = split.holdout_for(episodes, source)
-        which = "holdout episodes of the given split"
-    else:
-        seed = recorded.seed if recorded else 0
-        holdout, new = {}, []
-        for pid in sorted(episodes):
-            if recorded and pid in recorded.holdout and recorded.holdout[pid] in episodes[pid]:
-                holdout[pid] = recorded.holdout[pid]
-            else:
-                holdout[pid] = holdout_episode(pid, episodes[pid], seed)
-                new.append(pid)
-        if recorded is None:
-            which = f"one episode per participant by the split rule (seed {seed})"
-        elif not new:
-            which = "holdout episodes of the model's training split"
-        else:
-            which = (
-                f"holdout episodes of the model's training split; {len(new)} participant(s)"
-                f" it does not record by the split rule (seed {seed})"
-            )
-    same = _same_participants(meta, dataset, episodes)
-    if same != set(episodes) and split is None and recorded is not None:
-        which += "; participants whose data differs from the model's training data are new to it"
-    trained = _trained_episodes(meta)
-    leaks = sorted(f"{p}/{e}" for p, e in holdout.items() if p in same and e in trained.get(p, ()))
-    if leaks:
-        shown = ", ".join(leaks[:5]) + (" ..." if len(leaks) > 5 else "")
-        raise SplitError(
-            f"{dataset.root}: refusing to score {len(leaks)} episode(s) the model trained or"
-            f" early-stopped on ({shown}): evaluate with the split the model was trained with"
-        )
-    return holdout, which
 
 
 def _import(args: argparse.Namespace) -> int:
@@ -973,242 +634,18 @@ def _info(args: argparse.Namespace) -> int:
     return 0
 
 
-def default_build_overrides(device_name: str = "cpu") -> dict[str, Any]:
-    """The training settings of ``model build-default``: the thesis's configuration, pinned
-    to what makes it reproducible (one CPU thread: the sum order of a multi-threaded kernel
-    changes the weights, and so does another device)."""
-    return {"device": device_name, "threads": 1}
-
-
-# The shipped recipe, chosen on the early-stopping cross-entropy (never the holdout) among the
-# recipes of bench/mapping_table.py (docs/mapping.md, "Does the mapping earn its place"): the
-# thesis's network with dropout 0.3 instead of 0.63, 4 training seeds kept as an ensemble. No
-# temperature: it calibrates single events but over-sharpens the belief, which multiplies one
-# person's correlated events (KL to the soft truth after 25 events 0.56 -> 1.75).
-DEFAULT_PARAMS: dict[str, Any] = {"dropout": 0.3}
-DEFAULT_RUNS = 4
-
-
-def build_default(out: Path, seed: int = 7, device_name: str = "cpu", progress: bool = True):
-    """Simulate the default's dataset and train the default mapping; returns the model (the
-    caller saves it). Its weights are the shipped file's only in the pinned process that
-    ``model build-default`` runs it in (:func:`pinned_environment`): elsewhere they depend on
-    the CPU."""
-    from app.bridges.stage1 import SimulationConfig, simulate_dataset
-
-    with tempfile.TemporaryDirectory() as tmp:
-        root = Path(tmp) / "simulated"
-        config = SimulationConfig(seed=seed)
-        summary = simulate_dataset(root, config, progress=progress)
-        if progress:
-            print(f"simulating a stage-1 dataset: {summary}")
-        label = (
-            f"SIMULATED participants (empathic simulate-dataset --participants"
-            f" {config.participants} --episodes {config.episodes} --seed {seed})"
-        )
-        model, _ = train_model(
-            root,
-            dict(DEFAULT_PARAMS),
-            default_build_overrides(device_name),
-            0,
-            label=label,
-            split_source="new",
-            runs=DEFAULT_RUNS,
-            ensemble=True,
-        )
-    model.metadata["dataset"]["path"] = "(temporary)"
-    model.metadata["split_source"] = "drawn with seed 0 (carried in this model)"
-    model.metadata["rebuild"] = f"empathic model build-default --out PATH --seed {seed}"
-    return model
-
-
-# --- the pinned build process ------------------------------------------------------------------
-
-# What torch's CPU build picks by the CPU it runs on, pinned for the default's build so that its
-# file is the same on every x86-64 machine (the measurements: docs/mapping.md, "The default
-# mapping"). ATen reads ATEN_CPU_CAPABILITY when torch is imported, hence a process of its own.
-PINNED_ENV: dict[str, str] = {
-    # ATen's baseline kernels, which every x86-64 runs: the AVX2 build (also what an AVX-512
-    # CPU runs for this network) fuses multiply-adds and sums in other lanes
-    "ATEN_CPU_CAPABILITY": "default",
-    # MKL (every Linear's matrix products) in its reproducible branch; COMPATIBLE is the one
-    # MKL honours on every x86-64 (asked for AVX2 on an AMD CPU, it falls back to AUTO)
-    "MKL_CBWR": "COMPATIBLE",
-    # one thread: a multi-threaded kernel sums in another order
-    "OMP_NUM_THREADS": "1",
-    "MKL_NUM_THREADS": "1",
-    "OPENBLAS_NUM_THREADS": "1",
-}
-
-# The caller's choices of instruction sets, dropped from the build's environment: the pins
-# above replace the rest (and oneDNN is switched off in the build, see _check_pinned).
-CAPABILITY_VARS = frozenset(
-    {
-        "MKL_ENABLE_INSTRUCTIONS",
-        "MKL_DEBUG_CPU_TYPE",
-        "ONEDNN_MAX_CPU_ISA",
-        "DNNL_MAX_CPU_ISA",
-        "ONEDNN_CPU_ISA_HINTS",
-        "DNNL_CPU_ISA_HINTS",
-        "NPY_ENABLE_CPU_FEATURES",
-        "OPENBLAS_CORETYPE",
-    }
-)
-
-STOP_GRACE_S = 10.0  # for the build process to remove its temporary dataset after a Ctrl-C
-
-
-def pinned_environment(environ: Mapping[str, str]) -> dict[str, str]:
-    """The environment of the build process: ``environ`` without its choices of instruction
-    sets, with :data:`PINNED_ENV`, and NumPy (the simulation, the features) held to its
-    baseline: none of the code paths it dispatches to by the CPU."""
-    import numpy as np
-
-    env = {k: v for k, v in environ.items() if k not in CAPABILITY_VARS}
-    env.update(PINNED_ENV)
-    simd = np.show_config(mode="dicts").get("SIMD Extensions", {})
-    env["NPY_DISABLE_CPU_FEATURES"] = " ".join(simd.get("found", []) + simd.get("not found", []))
-    return env
-
-
-def _check_pinned() -> None:
-    """In the build process: refuse to build unless the pins took effect (a torch that ignores
-    ATEN_CPU_CAPABILITY, or --pinned-child given by hand), and keep oneDNN out: none of this
-    network's kernels reaches it today, and it would pick its kernels by the CPU."""
-    import torch
-
-    wrong = [f"{k}={os.environ.get(k)}" for k, v in PINNED_ENV.items() if os.environ.get(k) != v]
-    capability = torch.backends.cpu.get_cpu_capability()
-    if capability != "DEFAULT":
-        wrong.append(f"torch's CPU capability {capability}")
-    if wrong:
-        raise CommandError(
-            "model build-default",
-            f"the build process is not pinned ({', '.join(wrong)}): run it without --pinned-child",
-        )
-    torch.backends.mkldnn.enabled = False
-
-
-def _relay(fd: int, stream: TextIO) -> None:
-    """Copy what the build process writes to ``fd`` onto ``stream`` as it comes (progress bars
-    redraw with carriage returns, so chunks, not lines)."""
-    decoder = codecs.getincrementaldecoder("utf-8")(errors="replace")
-    with open(fd, "rb", buffering=0) as pipe:
-        while chunk := pipe.read(65536):
-            # a closed or broken stream (piped into head): drain on, or the child would block
-            with contextlib.suppress(OSError, ValueError):
-                stream.write(decoder.decode(chunk))
-                stream.flush()
-
-
-def _stop(process: subprocess.Popen, grace: float) -> int:
-    """Stop the build process and reap it; returns its exit status. SIGINT first, to its
-    process group (its KeyboardInterrupt removes its temporary dataset), SIGKILL after
-    ``grace`` seconds."""
-    if process.poll() is None:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(process.pid, signal.SIGINT)
-        try:
-            process.wait(timeout=grace)
-        except subprocess.TimeoutExpired:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(process.pid, signal.SIGKILL)
-    return process.wait()
-
-
-def _build_in_pinned_process(args: argparse.Namespace) -> int:
-    """Run this build again in a child process with :func:`pinned_environment`, and return
-    its exit status (it prints its own errors, the project's way)."""
-    from app.live.supervisor import PARENT_ENV
-
-    argv = [sys.executable, "-m", "app.cli", "model", "build-default", "--out", str(args.out)]
-    argv += ["--seed", str(args.seed), "--device", args.device, "--pinned-child"]
-    argv += ["--force"] if args.force else []
-    env = pinned_environment(os.environ)
-    env[PARENT_ENV] = str(os.getpid())  # it dies with this process (die_with_parent)
-    env["PYTHONUNBUFFERED"] = "1"  # its lines reach the terminal as they are written
-    with tempfile.TemporaryDirectory(prefix="empathic-build-") as scratch:
-        env["TMPDIR"] = scratch  # its simulated dataset: removed here, even if it was killed
-        return _run_child(argv, env)
-
-
-def _interrupt(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt
-
-
-def _run_child(argv: list[str], env: dict[str, str]) -> int:
-    """Run ``argv`` with its output relayed to this process's streams; returns its exit
-    status. The child is stopped and reaped on every way out of here: after a Ctrl-C (or a
-    SIGTERM, taken as one) it is interrupted in turn, and SIGKILLed after
-    :data:`STOP_GRACE_S`."""
-    from app.errors import EXIT_INTERRUPTED
-
-    out_r, out_w = os.pipe()
-    err_r, err_w = os.pipe()
-    try:
-        process = subprocess.Popen(
-            argv,
-            stdin=subprocess.DEVNULL,
-            stdout=out_w,
-            stderr=err_w,
-            env=env,
-            process_group=0,  # its own group: a Ctrl-C reaches this process, which stops it
-        )
-    except OSError as e:
-        os.close(out_r)
-        os.close(err_r)
-        raise CommandError(argv[0], f"cannot start the build process ({e})") from None
-    finally:
-        os.close(out_w)
-        os.close(err_w)
-    relays = [
-        threading.Thread(target=_relay, args=(fd, stream), daemon=True)
-        for fd, stream in ((out_r, sys.stdout), (err_r, sys.stderr))
-    ]
-    # a SIGTERM would end this process at once, leaving the child to the kernel: take it as a
-    # Ctrl-C (unless someone handles it already; handlers are set in the main thread only)
-    term = threading.current_thread() is threading.main_thread()
-    term = term and signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
-    interrupted = False
-    try:
-        if term:
-            signal.signal(signal.SIGTERM, _interrupt)
-        for relay in relays:
-            relay.start()
-        code = process.wait()
-    except KeyboardInterrupt:
-        interrupted = True
-        code = _stop(process, STOP_GRACE_S)
-    finally:
-        _stop(process, 0.0)  # any other way out (a second Ctrl-C among them)
-        for relay in relays:
-            if relay.ident is not None:  # started
-                relay.join()
-        if term:
-            signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    if interrupted and code != EXIT_INTERRUPTED:
-        raise KeyboardInterrupt  # it was killed before it could say so: main reports it
-    if code < 0:
-        raise CommandError(
-            "model build-default",
-            f"the build process (pid {process.pid}) was killed by"
-            f" {signal.Signals(-code).name} before it finished",
-        )
-    return code
-
-
 def _build_default(args: argparse.Namespace) -> int:
     _check_device(args.device)
     _check_model_outputs(args.out, [], args.force)  # before the minutes of work
     if not args.pinned_child:
-        return _build_in_pinned_process(args)
+        return build_in_pinned_process(args.out, args.seed, args.device, args.force)
     from app.live.supervisor import die_with_parent
 
     # stopped by SIGINT, which a shell's background job inherits ignored: a KeyboardInterrupt,
     # so that its temporary dataset goes too
     signal.signal(signal.SIGINT, signal.default_int_handler)
     die_with_parent(signal.SIGINT)
-    _check_pinned()
+    check_pinned()
     model = build_default(args.out, args.seed, args.device)
     _save_model(model, args.out)
     print(f"wrote {args.out}: {model.metadata['trained_on']}")

@@ -13,10 +13,14 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
+
+from app.errors import CommandError
 
 DEFAULT_REWARDS: dict[str, float] = {"passenger": 6.0, "road_block": -1.0, "parked_car": -5.0}
 
@@ -189,3 +193,17 @@ def statement(entries: Sequence[LedgerEntry | Mapping[str, Any]]) -> list[str]:
         lines.append(f"{_field(e, 'note'):<52} {cents / 100:+9.2f}   balance {balance / 100:9.2f}")
     lines.append(f"{'total':<52} {balance / 100:9.2f}")
     return lines
+
+
+def read_payout_table(path: str | os.PathLike[str]) -> PayoutTable:
+    """The payout table in the JSON file ``path`` (``--payout FILE``), or CommandError."""
+    p = Path(path)
+    if p.is_dir():
+        raise CommandError(p, "is a folder, not a payout table (a JSON file)")
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise CommandError(p, "no such payout table") from None
+    except UnicodeDecodeError:
+        raise CommandError(p, "not a payout table (not UTF-8 text)") from None
+    return parse_table(text, str(p))

@@ -34,6 +34,12 @@ import numpy as np
 
 from reaction.schema import Frame, FrameStream
 
+STORE_NOTE = (
+    "STORE is a session store written by collect or online (SQLite; docs/store.md). A missing,"
+    " corrupt or foreign file, or one from a newer empathic, is an error (exit 2)."
+)
+"""What every command that reads a store says about it (its help's epilog)."""
+
 SCHEMA_VERSION: int = 1
 APPLICATION_ID: int = 0x454D5054  # "EMPT": recognises our files among other SQLite databases
 FLUSH_INTERVAL: float = 0.5  # seconds: the oldest buffered stream row is never older at commit
