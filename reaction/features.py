@@ -463,8 +463,6 @@ class StreamingExtractor:
         face = float(np.mean([self._face[i] for i in rel]))
         return Window(fau, head, face, self._t[anchor - first_kept])
 
-    window_at = window  # the name live code has used
-
     def timestamp_of(self, index: int) -> float | None:
         """The camera time of absolute raw frame ``index``, if it has arrived and is kept."""
         if not self.first_kept <= index < self.frames_seen:

@@ -99,8 +99,11 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
 
 def test_the_walk_sees_imports_inside_functions_and_relative_ones():
     graph, _ = import_graph()
-    assert "app.commands.online" in graph
     assert "app.live.session" in graph["app.commands.online"]  # imported inside a function
+    assert "app.offline.holdout" in graph["app.commands.replay"]  # likewise
+    assert "app.live.input_log" in graph["app.study.replay"]  # a module-level ``from``
+    assert "app.live.viz" in graph["app.live.recorder"]  # a relative import, in a function
+    assert "belief.rankings" in graph["belief.posterior"]  # a relative one at module level
     assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
     assert find_cycle({"a": {"b"}, "b": set()}) is None
 

@@ -75,7 +75,7 @@ def test_streaming_and_batch_give_identical_features(config):
     assert ex.frame_index_at(stream.timestamp[500] - 1e-9) == 500
     assert ex.frame_index_at(stream.timestamp[-1] + 1.0) is None
     for anchor in (10, 200, 500, 850):
-        a, b = batch.window(anchor), ex.window_at(anchor)
+        a, b = batch.window(anchor), ex.window(anchor)
         assert (a is None) == (b is None)
         if a is not None:
             assert np.array_equal(a.fau, b.fau) and np.array_equal(a.head, b.head)
@@ -252,7 +252,7 @@ def test_windows_after_eviction_match_batch_with_the_anchor_timestamp(config):
             continue
         first = ex.frames_seen - 100  # the oldest frame still kept
         for anchor in range(first - 10, ex.frames_seen):
-            live = ex.window_at(anchor)
+            live = ex.window(anchor)
             ends = anchor + config.window_ends
             if min(anchor, ends[0]) < first or ends[-1] >= ex.frames_seen:
                 assert live is None  # evicted, or not arrived yet
