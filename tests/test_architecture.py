@@ -138,6 +138,38 @@ def test_nothing_but_the_entry_point_imports_the_commands():
     assert offences == []
 
 
+PLUMBING = {"app.argtypes", "app.errors", "app.outputs", "app.plots"}
+"""The shared plumbing at app/ top level, which every layer may use."""
+
+LAYERS = {  # a layer of app/ -> the other layers of app/ it may import (its __init__ says so)
+    "plumbing": set(),
+    "app.bridges": {"plumbing"},
+    "app.live": {"plumbing", "app.bridges"},
+    "app.study": {"plumbing", "app.bridges", "app.live"},
+    "app.offline": {"plumbing", "app.bridges", "app.live"},
+    "app.commands": {"plumbing", "app.bridges", "app.live", "app.study", "app.offline"},
+}
+
+
+def _layer(name: str) -> str | None:
+    if name in PLUMBING:
+        return "plumbing"
+    parts = name.split(".")
+    return ".".join(parts[:2]) if parts[0] == "app" and len(parts) > 1 else None
+
+
+def test_each_layer_of_app_imports_only_the_layers_below_it():
+    graph, _ = import_graph()
+    offences = [
+        f"{name} imports {target}"
+        for name, targets in sorted(graph.items())
+        if _layer(name) in LAYERS
+        for target in sorted(targets)
+        if _layer(target) not in (None, _layer(name), *LAYERS[_layer(name)])
+    ]
+    assert offences == []
+
+
 def test_the_domain_packages_keep_to_themselves():
     _, raw = import_graph()
 

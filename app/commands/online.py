@@ -232,8 +232,9 @@ def register(commands: argparse._SubParsersAction) -> None:
 
 def _online(args: argparse.Namespace) -> int:
     from app.live.session import run_online
+    from app.study.online import session_hooks
 
-    return run_online(args)
+    return run_online(args, session_hooks())
 
 
 def _node(args: argparse.Namespace) -> int:

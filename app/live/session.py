@@ -5,8 +5,9 @@ it: the hub (a zenoh router on a unix socket inside the run folder, no TCP port 
 processes (:mod:`app.live.supervisor`), the recorder of the session folder
 (:mod:`app.live.recorder`) and the rerun viewer; then report.
 
-May import the shared plumbing at ``app/`` top level, ``app.live`` and ``app.study``; never a
-command.
+What a study adds (``--store``, ``--lsl``) comes in as :class:`StudyHooks` from the command:
+this module may import the shared plumbing at ``app/`` top level, ``app.live``, the bridges and
+the domain packages; never ``app.study`` (which sits above the live session) nor a command.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import subprocess
 import sys
 import time
 import urllib.parse
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -189,7 +191,19 @@ def _bus_args(socket_path: Path) -> list[str]:
     return ["--mode", "client", "--connect", f"unixsock-stream/{socket_path}"]
 
 
-def plan_session(args: argparse.Namespace) -> Plan:
+@dataclass(frozen=True)
+class StudyHooks:
+    """What a study adds to a live session, given by the command that runs it
+    (:func:`app.study.online.session_hooks`): ``--store`` - the session joins the study's
+    session store - and ``--lsl`` - its streams are mirrored to Lab Streaming Layer."""
+
+    default_participant: Callable[[str], str | None]  # (source kind) -> participant id
+    check_store: Callable[..., str | None]  # (store, participant, source kind, out=, inputs=)
+    finish_store: Callable[..., Any]  # (store, participant, out, interrupted=) -> (number,...)
+    lsl_mirror: Callable[..., Any]  # (session, time_scale=) -> a mirror of the streams
+
+
+def plan_session(args: argparse.Namespace, study: StudyHooks | None = None) -> Plan:
     """Check every input and option of ``empathic online``; raises CommandError."""
     from app.live.recorder import SESSION_FILES
     from app.outputs import check_output_dir
@@ -273,10 +287,10 @@ def plan_session(args: argparse.Namespace) -> Plan:
         if given is not None and dest not in taken and _non_default(args, dest):
             raise CommandError(f"--{dest}", "no node of this session takes this option")
     if getattr(args, "store", None) is not None:  # last: a store it creates is kept only now
-        from app.study.replay import check_online_store, default_online_participant
-
-        pid = args.participant or default_online_participant(args.source.kind)
-        args.participant = check_online_store(
+        if study is None:
+            raise CommandError("--store", "this session runs without a study")
+        pid = args.participant or study.default_participant(args.source.kind)
+        args.participant = study.check_store(
             args.store, pid, args.source.kind, out=out, inputs=inputs
         )
     return Plan(out, session, args.port, socket_path, level, node_args, node_options)
@@ -359,15 +373,15 @@ def _wait_port(port: int, timeout: float, stop: Stop) -> bool:
     return False
 
 
-def run_online(args: argparse.Namespace) -> int:
+def run_online(args: argparse.Namespace, study: StudyHooks | None = None) -> int:
     from app.live.protocol import Keys
     from app.live.recorder import SessionRecorder
     from app.live.supervisor import NodeFailed, NodeSpec, Supervisor
     from app.live.viz import SessionViz, has_display
     from app.outputs import write_text
 
-    plan = plan_session(args)  # everything checked: nothing has started yet
-    lsl = _lsl_mirror(args, plan)  # pylsl missing is a clear error before anything starts
+    plan = plan_session(args, study)  # everything checked: nothing has started yet
+    lsl = _lsl_mirror(args, plan, study)  # pylsl missing is a clear error before anything starts
     keys = Keys(plan.session)
     # A live viewer: --serve (web, on 127.0.0.1), or a native window when a display exists
     # (started here bound to 127.0.0.1: rr.spawn's viewer would listen on every interface).
@@ -485,21 +499,21 @@ def run_online(args: argparse.Namespace) -> int:
                 recorder.close()
                 _print_summary(plan, recorder)
                 if getattr(args, "store", None) is not None:
-                    _store_session(args, plan, stop() or not completed)
+                    _store_session(args, plan, stop() or not completed, study)
             if lsl is not None:
                 lsl.close()
                 print(lsl.summary(), file=sys.stderr)
             restore()
 
 
-def _lsl_mirror(args: argparse.Namespace, plan: Plan) -> Any:
+def _lsl_mirror(args: argparse.Namespace, plan: Plan, study: StudyHooks | None) -> Any:
     if not getattr(args, "lsl", False):
         if getattr(args, "lsl_wait", 0.0):
             raise CommandError("--lsl-wait", "only with --lsl")
         return None
-    from app.study.lsl import LslMirror
-
-    return LslMirror(plan.session, time_scale=args.time_scale)
+    if study is None:
+        raise CommandError("--lsl", "this session runs without a study")
+    return study.lsl_mirror(plan.session, time_scale=args.time_scale)
 
 
 def _wait_lsl(args: argparse.Namespace, lsl: Any, log: Any, stop: Stop) -> None:
@@ -513,10 +527,11 @@ def _wait_lsl(args: argparse.Namespace, lsl: Any, log: Any, stop: Stop) -> None:
         log("LSL: every stream has a consumer" if ok else "LSL: starting without a consumer")
 
 
-def _store_session(args: argparse.Namespace, plan: Plan, interrupted: bool) -> None:
-    from app.study.replay import finish_online_store
-
-    stored = finish_online_store(args.store, args.participant, plan.out, interrupted=interrupted)
+def _store_session(
+    args: argparse.Namespace, plan: Plan, interrupted: bool, study: StudyHooks | None
+) -> None:
+    assert study is not None  # plan_session refused --store without it
+    stored = study.finish_store(args.store, args.participant, plan.out, interrupted=interrupted)
     if stored is not None:
         print(
             f"stored as {args.store}#{stored[0]} (replay: empathic replay {args.store}#{stored[0]})"
