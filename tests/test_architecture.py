@@ -1,8 +1,9 @@
 """The layers of the code, checked by reading it: every import (at module level and inside
 functions) of app/, reaction/, robotaxi/ and belief/ is resolved with ``ast``, and the
 graph of project modules must have no cycle; a command never imports another command; the
-domain packages never import app; belief needs neither torch nor zenoh; robotaxi knows
-nothing of reaction or belief."""
+domain packages never import app; belief needs neither torch nor zenoh; robotaxi and reaction
+know nothing of each other or of belief; each layer of app/ imports only the layers below it
+(docs/architecture.md)."""
 
 from __future__ import annotations
 
@@ -180,7 +181,7 @@ def test_the_domain_packages_keep_to_themselves():
     for name in sorted(raw):
         top = name.split(".")[0]
         forbidden = {
-            "reaction": {"app"},
+            "reaction": {"app", "robotaxi", "belief"},
             "robotaxi": {"app", "reaction", "belief"},
             "belief": {"app", "reaction", "robotaxi", "torch", "zenoh"},
         }.get(top, set())
