@@ -11,8 +11,9 @@ from typing import Any
 
 from app.argtypes import SEED, float_in, int_in
 from app.errors import CommandError
+from app.offline.ablations import ablation_plan, run_ablations
 from app.offline.holdout import evaluation_holdout
-from app.offline.training import load_dataset, train_model
+from app.offline.training import load_dataset
 from app.outputs import check_output_dir, write_bytes, write_text
 
 EVALUATE_FILES = (
@@ -178,7 +179,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         out, model, dataset, data, holdout, which = _load(args, EVALUATE_FILES, "_evaluation")
         # the logistic's parts and the ablations' settings are checked before any work
         parts = logistic_parts(model.metadata, data, holdout) if args.baselines else None
-        plan = _ablation_plan(args, model, holdout) if args.ablations else None
+        plan = ablation_plan(model, args.model, args.dataset, holdout) if args.ablations else None
         preds = holdout_predictions(model, data, holdout)
         report = evaluate_predictions(preds, holdout, seed=args.seed)
     report.update(
@@ -203,7 +204,9 @@ def _evaluate(args: argparse.Namespace) -> int:
     if args.ablations:
         report["ablations"] = {}
         with _evaluation_errors(args.model, args.dataset):
-            curves.update(_ablations(args, plan, holdout, report["ablations"]))
+            curves.update(
+                run_ablations(args.dataset, plan, holdout, args.seed, report["ablations"])
+            )
     taus = {p: r["tau"] for p, r in scored.items()}
     rand = {p: r["random_tau"] for p, r in scored.items()}
     s, b = report["summary"], report["random_baseline"]
@@ -359,88 +362,6 @@ def _print_baselines(b: dict[str, Any], draws: int) -> None:
             f" one-sided Wilcoxon p = {d['wilcoxon_p']:.3g} ({d['n_nonzero']} of {d['n']}"
             " participants differ)"
         )
-
-
-ABLATION_KEYS = ("max_epochs", "patience", "epoch_windows", "anchors", "seed", "device")
-
-
-def _ablation_plan(args: argparse.Namespace, model, holdout: dict[str, str]) -> dict[str, Any]:
-    """What the ablations retrain with, read from the model's training record and checked
-    before any work: its settings and hyper-parameters (errors name the model file) and its
-    split, which must be the one evaluated here."""
-    from app.offline.holdout import model_split
-    from reaction.search import check_params
-    from reaction.training import TrainConfig
-
-    meta = model.metadata
-    config = meta.get("train_config")
-    if not isinstance(config, dict) or not all(k in config for k in ABLATION_KEYS):
-        raise CommandError(
-            args.model, "no training record: ablations retrain a model made by 'empathic train'"
-        )
-    overrides = {k: config[k] for k in ABLATION_KEYS}
-    params = meta.get("params", {})
-    try:
-        TrainConfig(**overrides)
-    except (TypeError, ValueError) as e:
-        raise CommandError(args.model, f"its recorded 'train_config' cannot be used: {e}") from None
-    try:
-        params = check_params(params)
-    except ValueError as e:
-        raise CommandError(args.model, f"its recorded 'params' cannot be used: {e}") from None
-    split = model_split(meta)
-    if split is None or any(split.holdout.get(p) != e for p, e in holdout.items()):
-        raise CommandError(
-            args.dataset,
-            "ablations retrain on the model's own training dataset and split: evaluate it on"
-            " that dataset",
-        )
-    return {"model": args.model, "overrides": overrides, "params": params, "split": split}
-
-
-def _ablations(
-    args: argparse.Namespace, plan: dict[str, Any], holdout: dict[str, str], into: dict[str, Any]
-) -> dict[str, list]:
-    """Retrain without the auxiliary task, on FAU only and on head motion only (with the
-    settings of :func:`_ablation_plan`); their summaries go into ``into``, their tau curves
-    are returned."""
-    from app.bridges.evaluation import evaluate_holdout
-    from app.plots import early_stopping_ce
-
-    variants = {
-        "no aux": {"no_aux": True},
-        "FAU only": {"embed_head": 0},
-        "head only": {"embed_fau": 0},
-    }
-    curves = {}
-    for name, change in variants.items():
-        params = {**plan["params"], **{k: v for k, v in change.items() if k != "no_aux"}}
-        print(f"ablation: {name}")
-        try:
-            variant, vdata = train_model(
-                args.dataset,
-                params,
-                dict(plan["overrides"]),
-                no_aux=change.get("no_aux", False),
-                split=plan["split"],
-            )
-        except CommandError as e:
-            if e.where not in ("options", "hyper-parameters"):
-                raise
-            # those are the model's recorded settings, not options of this command
-            raise CommandError(plan["model"], f"its recorded training settings: {e.what}") from None
-        r = evaluate_holdout(variant, vdata, holdout, seed=args.seed)
-        into[name] = {
-            "summary": r["model"],
-            "after_events": r["after_events"],
-            "excluded": r["excluded"],
-            "taus": {p: v["tau"] for p, v in r["participants"].items()},
-            "best_early_stopping_ce": min(
-                early_stopping_ce(h) for h in variant.metadata["history"]
-            ),
-        }
-        curves[name] = r["curves"]
-    return curves
 
 
 def _priors(args: argparse.Namespace) -> int:
