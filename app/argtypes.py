@@ -102,7 +102,8 @@ def source_arg(text: str) -> Source:
     """The ``--source KIND[:ARG]`` type of every command that takes one (``online``, ``node
     reaction``, ``collect``): an empty value is a mistake (an unset shell variable), not the
     default."""
+    from reaction.sources import split_source  # here: the CLI starts without numpy
+
     if not text.strip():
         raise argparse.ArgumentTypeError("empty; use sim, flat, replay:FILE.csv, ... (see --help)")
-    kind, sep, arg = text.partition(":")
-    return Source(kind.strip().lower(), arg if sep else None)
+    return Source(*split_source(text))

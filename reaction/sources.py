@@ -175,6 +175,13 @@ class SourceSpec:
         return self.kind if self.path is None else f"{self.kind}:{self.path}"
 
 
+def split_source(text: str) -> tuple[str, str | None]:
+    """The grammar of ``--source KIND[:ARG]``: ``(kind, arg)``, the kind lower-cased, ``arg``
+    None when there is no colon. What each kind's argument must be: :func:`parse_source`."""
+    kind, sep, arg = text.strip().partition(":")
+    return kind.strip().lower(), (arg if sep else None)
+
+
 def parse_source(spec: str) -> SourceSpec:
     """``--source KIND[:ARG]`` -> a SourceSpec, checking files before anything starts.
 
@@ -183,8 +190,9 @@ def parse_source(spec: str) -> SourceSpec:
     camera that does not open or give a frame, or a video file OpenCV cannot read (both are
     opened briefly to check, then released)."""
     text = (spec or "sim").strip()
-    kind, sep, arg = text.partition(":")
-    kind = kind.strip().lower()
+    kind, arg = split_source(text)
+    sep = arg is not None
+    arg = arg or ""
     opt = f"--source {text}"
     if kind not in SOURCE_KINDS:
         raise SourceError(
