@@ -27,6 +27,11 @@ from reaction.fileio import write_atomically
 from reaction.jsonfile import JSONFileError, read_json
 
 TIMELINE_FORMAT = "empathic-timeline/1"
+
+FALLBACK_STEP_PERIOD = 0.75
+"""The step period assumed for a timeline of one step, which shows none: the studies' pace,
+``robotaxi.timing.STUDY_STEP_PERIOD`` (this package knows nothing of the game, so a test keeps
+the two equal)."""
 OBJECT_NAMES: tuple[str, ...] = ("passenger", "road_block", "parked_car")
 REWARD_CLASSES: tuple[float, ...] = (-5.0, -1.0, 6.0)
 """Reward values in the mapping network's class order (class 0 = -5, 1 = -1, 2 = +6)."""
@@ -163,7 +168,7 @@ class Timeline:
     def typical_period(self) -> float:
         times = [self.start] + [s.t for s in self.steps]
         gaps = sorted(b - a for a, b in itertools.pairwise(times))
-        return gaps[len(gaps) // 2] if gaps else 0.75
+        return gaps[len(gaps) // 2] if gaps else FALLBACK_STEP_PERIOD
 
     def events(self) -> list[Event]:
         out = []

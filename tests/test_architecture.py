@@ -187,3 +187,11 @@ def test_the_domain_packages_keep_to_themselves():
         }.get(top, set())
         offences += [f"{name} imports {r}" for r in sorted(roots(name) & forbidden)]
     assert offences == []
+
+
+def test_the_one_step_period_reaction_assumes_is_the_studies_pace():
+    # reaction may not import robotaxi, so its fallback is a number of its own, kept equal here
+    from reaction.timeline import FALLBACK_STEP_PERIOD
+    from robotaxi.timing import STUDY_STEP_PERIOD
+
+    assert FALLBACK_STEP_PERIOD == STUDY_STEP_PERIOD

@@ -25,7 +25,7 @@ from pathlib import Path
 from app.argtypes import POSITIVE_INT, Source, float_in, int_in, source_arg
 from app.live.nodes import NODES, add_common_options
 from app.live.session import DEFAULT_RESTARTS
-from robotaxi.timing import STUDY_STEP_PERIOD
+from robotaxi.timing import STAGE1_PICKUP_PERIOD, STAGE1_STEP_PERIOD, STUDY_STEP_PERIOD
 
 
 def register(commands: argparse._SubParsersAction) -> None:
@@ -39,7 +39,7 @@ def register(commands: argparse._SubParsersAction) -> None:
         " over zenoh on 127.0.0.1, supervised; the session is saved in --out (config.json,"
         " steps.csv, predictions.jsonl, belief.csv, events.log, session.rrd for rerun)."
         " Ctrl-C stops every process cleanly.",
-        epilog="At the studies' pace (0.75 s a step, 200 steps: 2.5 minutes):"
+        epilog=f"At the studies' pace ({STUDY_STEP_PERIOD:g} s a step, 200 steps: 2.5 minutes):"
         " empathic online. Fast: empathic online --headless --time-scale 20."
         " View a session afterwards: rerun runs/<date-time>/session.rrd.",
     )
@@ -107,7 +107,8 @@ def register(commands: argparse._SubParsersAction) -> None:
         default=None,
         metavar="SECONDS",
         help="game seconds a step that took an object stays on screen (default: --step-period;"
-        " the stage-1 replays: --step-period 0.79 --pickup-period 1.17)",
+        f" the stage-1 replays: --step-period {STAGE1_STEP_PERIOD:g} --pickup-period"
+        f" {STAGE1_PICKUP_PERIOD:g})",
     )
     online.add_argument(
         "--lockstep",
