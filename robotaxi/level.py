@@ -307,14 +307,23 @@ class Level:
         return level
 
 
+def level_file(name_or_path: str | Path) -> Path | None:
+    """The file a level spec names, or None for a built-in level's name: how
+    :func:`load_level` tells them apart (and what a command counts as an input file)."""
+    path = Path(name_or_path)
+    if path.suffix == ".json" or path.exists() or os.sep in str(name_or_path):
+        return path
+    return None
+
+
 def load_level(name_or_path: str | Path) -> Level:
     """Load a level by built-in name (e.g. ``8x8-blank``) or from a JSON file path.
 
     Any problem - a missing or unreadable file, bytes that are not UTF-8 JSON, JSON nested too
     deeply, NaN or Infinity, a field of the wrong type - is a :class:`LevelError` whose message
     starts with the file."""
-    path = Path(name_or_path)
-    if path.suffix == ".json" or path.exists() or os.sep in str(name_or_path):
+    path = level_file(name_or_path)
+    if path is not None:
         return Level.from_dict(read_level_json(path), source=str(path))
     name = str(name_or_path)
     res = resources.files("robotaxi") / "levels" / f"{name}.json"

@@ -26,6 +26,7 @@ from robotaxi.level import (
     LevelError,
     ObjectType,
     builtin_levels,
+    level_file,
     load_level,
 )
 from robotaxi.timing import STUDY_STEP_PERIOD
@@ -290,19 +291,13 @@ def _play(args: argparse.Namespace) -> int:
     return _run(args, human=True)
 
 
-def _level_file(spec: str) -> Path | None:
-    """The level's file when ``--level`` names one (an input no output may replace)."""
-    p = Path(spec)
-    return p if p.suffix == ".json" or p.exists() else None
-
-
 def _screenshot_folders(args: argparse.Namespace) -> list[Path]:
     """Check ``--screenshots DIR`` before the episode starts; returns a folder per episode.
 
     DIR must be new or empty: runs are never mixed. With ``--force`` the step_NNNN.png files
     an earlier run left there are removed (nothing else is touched)."""
     root: Path = args.screenshots
-    inputs = [_level_file(args.level)]
+    inputs = [level_file(args.level)]
     if root.is_symlink() or (root.exists() and not root.is_dir()):
         raise CommandError(root, "the screenshot folder exists and is not a folder")
     folders = [root]
@@ -343,7 +338,7 @@ def _out_folder(args: argparse.Namespace) -> Path | None:
         while out.exists():  # two runs in the same second
             out, n = Path("runs") / f"watch-{stamp}-{n}", n + 1
     names = [name for k in range(1, args.episodes + 1) for name in _out_files(k).values()]
-    return check_output_dir(out, names, inputs=[_level_file(args.level)], force=args.force)
+    return check_output_dir(out, names, inputs=[level_file(args.level)], force=args.force)
 
 
 @dataclass

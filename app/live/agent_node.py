@@ -134,9 +134,9 @@ def run(args: argparse.Namespace) -> int:
     record = getattr(args, "record_inputs", None)
     if record is not None:
         from app.outputs import check_output
+        from robotaxi.level import level_file
 
-        level_file = Path(args.level) if Path(args.level).suffix == ".json" else None
-        inputs = [level_file, None if args.prior == "uniform" else Path(args.prior)]
+        inputs = [level_file(args.level), None if args.prior == "uniform" else Path(args.prior)]
         from reaction.mapping import is_default_name
 
         inputs.append(None if is_default_name(args.model) else Path(args.model))

@@ -96,11 +96,6 @@ def options_of(p: argparse.ArgumentParser) -> set[str]:
     return {s for a in p._actions for s in a.option_strings}
 
 
-def level_file(spec: str) -> Path | None:
-    p = Path(spec)
-    return p if p.suffix == ".json" or p.exists() else None
-
-
 def jsonable(v: Any) -> Any:
     if isinstance(v, Path | Source):
         return str(v)

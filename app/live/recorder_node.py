@@ -12,7 +12,8 @@ from pathlib import Path
 from typing import Any
 
 from app.errors import EXIT_INTERRUPTED, EXIT_OK
-from app.live.nodes import Stop, jsonable, level_file, versions
+from app.live.nodes import Stop, jsonable, versions
+from robotaxi.level import level_file
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -35,13 +35,13 @@ from app.live.nodes import (
     RaisingParser,
     Stop,
     jsonable,
-    level_file,
     node_module,
     node_parser,
     options_of,
     versions,
 )
 from app.live.prior import read_prior
+from robotaxi.level import level_file
 
 START_TIMEOUT = 120.0  # real seconds for the agent and reaction nodes to come up (torch import)
 
