@@ -216,21 +216,6 @@ def register(commands: argparse._SubParsersAction) -> None:
     node.set_defaults(run=_node)
 
 
-# --- node parsers --------------------------------------------------------------------------
-
-
-# --- empathic node NAME --------------------------------------------------------------------
-
-
-# --- validation (before any process starts) -------------------------------------------------
-
-
-# --- empathic online -----------------------------------------------------------------------
-
-
-# --- the recorder node ---------------------------------------------------------------------
-
-
 def _online(args: argparse.Namespace) -> int:
     from app.live.session import run_online
     from app.study.online import session_hooks

@@ -20,8 +20,9 @@ Two ways through, chosen by what was recorded:
   frames and events through an ``OnlineLearner`` at the moments a live agent would have
   received them (the live code path, slower; the same probabilities, see the tests).
 
-Pure logic here, except the small readers and writers at the end (agent input logs, report
-files, the rerun recording, the real-time publisher), which the command wires.
+Pure logic here, except the small readers and writers (the agent input log's reader - its
+format and writer are :mod:`app.live.input_log` -, report files, the rerun recording, the
+real-time publisher), which the command wires.
 """
 
 from __future__ import annotations
@@ -63,7 +64,7 @@ class ReplayError(ValueError):
     """A source that cannot be replayed; ``str`` is ``"<file>: <what>"``."""
 
 
-# --- the agent's input log -------------------------------------------------------------------
+# --- the agent's input log (written by app.live.input_log) ----------------------------------
 
 
 def messages_protocol(messages: Sequence[tuple[str, bytes, float]]) -> int | None:
