@@ -93,8 +93,9 @@ INPUTS: dict[str, list[str]] = {
 @pytest.fixture(scope="module")
 def originals(tmp_path_factory):
     """Inputs that take a while to make, made once: a short video and a filled study store."""
+    from support import simulate_into_store
+
     from app.bridges.stage1 import SimulationConfig
-    from app.study.export import simulate_into_store
     from app.study.store import Store
     from reaction.face.synthetic import SyntheticConfig, make_test_video
 

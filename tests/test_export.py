@@ -7,9 +7,9 @@ import os
 import sqlite3
 
 import pytest
+from support import simulate_into_store
 
 from app.bridges.stage1 import SimulationConfig, simulate_dataset
-from app.study.export import simulate_into_store
 from app.study.store import SCHEMA_VERSION, Store
 from reaction.dataset import Dataset
 

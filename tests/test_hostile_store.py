@@ -14,9 +14,9 @@ import sqlite3
 from pathlib import Path
 
 import pytest
+from support import simulate_into_store
 
 from app.bridges.stage1 import SimulationConfig
-from app.study.export import simulate_into_store
 from app.study.store import Store
 
 TINY = SimulationConfig(participants=2, episodes=2, pool=2, seed=7)

@@ -1,5 +1,5 @@
 """From session stores to the stage-1 dataset layout (docs/dataset.md), so collected data
-trains with ``empathic train`` unchanged; and a simulated filling of a store for tests.
+trains with ``empathic train`` unchanged.
 
 Per participant, in the order sessions and episodes were recorded, every finished, paid
 episode of a collection session becomes ``episode_1``, ``episode_2``, ...: its frames as they
@@ -17,7 +17,7 @@ import shutil
 import statistics
 import tempfile
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -263,74 +263,8 @@ def open_stores(paths: Sequence[str | os.PathLike[str]]) -> Iterator[list[Store]
             s.close()
 
 
-# --- a store filled by simulation (tests, rehearsals) --------------------------------------------
-
-
-def simulate_into_store(store: Store, config: Any, model: Any = None) -> list[int]:
-    """Fill ``store`` as collection sessions of simulated participants would, drawing exactly
-    what ``app.bridges.stage1.simulate_dataset(config, model)`` draws: the same participants watch
-    the same episodes with the same timelines and frames (annotations are not stored). Each
-    participant gets one finished session with its ledger. Returns the session ids."""
-    from app.bridges.stage1 import SimulationConfig, simulation_draws
-    from app.study.payout import ROBOTAXI, episode_entries, start_entry
-    from reaction.simulator import ReactionModel
-
-    assert isinstance(config, SimulationConfig)
-    draws = simulation_draws(config, model or ReactionModel())
-    sessions = []
-    for k, person in enumerate(draws.people):
-        pid = person.pid
-        store.add_participant(pid, consent_data=True, consent_video=False,
-                              meta={"simulated": True, "seed": person.seed})  # fmt: skip
-        sid = store.start_session(pid, "collect", {"simulated": asdict(config)})
-        sessions.append(sid)
-        store.ledger_append(
-            pid, **_entry(start_entry(ROBOTAXI, f"sim/{sid}/start")), session_id=sid
-        )
-        for w in person.episodes:
-            j, i, offset, timeline, session = (
-                w.index,
-                w.pool_index,
-                w.clock_offset,
-                w.timeline,
-                w.session,
-            )
-            ep = draws.pool[i]
-            eid = store.start_episode(
-                sid, j + 1, name=f"pool_{i}", kind="mixed", seed=draws.pool_seeds[i],
-                level=draws.level.name, skin="amber", source="simulated", clock_offset=offset,
-            )  # fmt: skip
-            store.add_offset(eid, offset, 0.0, None)
-            store.add_frames(eid, session.frames)
-            for n, (step, result) in enumerate(zip(timeline.steps, ep.steps, strict=True), 1):
-                st = result.state
-                state = {
-                    "head": list(st.head),
-                    "heading": st.heading.name,
-                    "objects": [[c[0], c[1], o.key] for c, o in sorted(st.objects.items())],
-                    "bounced": bool(result.bounced),
-                }
-                store.add_step(eid, n, step.t, ACTION_NAMES[result.action], step.reward,
-                               step.object, state)  # fmt: skip
-                if step.reward != 0:
-                    label = REWARD_CLASSES.index(step.reward)
-                    store.add_event(eid, n, step.t, step.object or "", step.reward, label)
-            store.finish_episode(eid, steps=len(ep), earnings=float(ep.score))
-            for e in episode_entries(ROBOTAXI, f"sim/{sid}/episode_{j + 1}",
-                                     [s.reward for s in timeline.steps]):  # fmt: skip
-                store.ledger_append(pid, **_entry(e), session_id=sid, episode_id=eid)
-        store.add_survey(sid, {"age": 20 + k, "ai_familiarity": 1 + k % 5})
-        store.finish_session(sid)
-    return sessions
-
-
-def _entry(e: Any) -> dict[str, Any]:
-    return {"key": e.key, "kind": e.kind, "amount": e.amount, "note": e.note}
-
-
 __all__ = [
     "ExportReport",
     "episode_timeline_from_store",
     "export_dataset",
-    "simulate_into_store",
 ]
