@@ -13,22 +13,22 @@ import sys
 import traceback
 from collections.abc import Sequence
 
-from app import (
-    cmd_collect,
-    cmd_dataset,
-    cmd_evaluate,
-    cmd_face,
-    cmd_features,
-    cmd_forget,
-    cmd_keys,
-    cmd_online,
-    cmd_replay,
-    cmd_robotaxi,
-    cmd_study,
-    cmd_train,
+from app.argtypes import Parser
+from app.commands import (
+    collect,
+    dataset,
+    evaluate,
+    face,
+    features,
+    forget,
+    keys,
+    online,
+    replay,
+    robotaxi,
+    study,
+    train,
 )
 from app.errors import (
-    EXIT_ERROR,
     EXIT_INTERNAL,
     EXIT_INTERRUPTED,
     describe_os_error,
@@ -38,14 +38,6 @@ from app.errors import (
 
 PRIVATE_UMASK = 0o077
 """The umask every command runs under: what it creates is readable by its user only."""
-
-
-class Parser(argparse.ArgumentParser):
-    """argparse with the project's error line (usage errors exit 2, as argparse's do)."""
-
-    def error(self, message: str):  # type: ignore[override]
-        self.print_usage(sys.stderr)
-        self.exit(EXIT_ERROR, f"empathic: error: {self.prog}: {message}\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -66,18 +58,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="show the full traceback of an error (may also follow the command's own options)",
     )
     commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    cmd_robotaxi.register(commands)
-    cmd_features.register(commands)
-    cmd_face.register(commands)
-    cmd_dataset.register(commands)
-    cmd_train.register(commands)
-    cmd_evaluate.register(commands)
-    cmd_online.register(commands)
-    cmd_study.register(commands)
-    cmd_forget.register(commands)
-    cmd_replay.register(commands)
-    cmd_collect.register(commands)
-    cmd_keys.register(commands)
+    robotaxi.register(commands)
+    features.register(commands)
+    face.register(commands)
+    dataset.register(commands)
+    train.register(commands)
+    evaluate.register(commands)
+    online.register(commands)
+    study.register(commands)
+    forget.register(commands)
+    replay.register(commands)
+    collect.register(commands)
+    keys.register(commands)
     return parser
 
 

@@ -1,380 +1,55 @@
-"""``empathic online`` (the main job) and ``empathic node game|reaction|agent|recorder``.
+"""A live online-learning session on one machine (``empathic online``): plan it - check every
+input and option and build each node's command line before any process starts - then run
+it: the hub (a zenoh router on a unix socket inside the run folder, no TCP port unless
+``--port`` asks for one on 127.0.0.1), the game, reaction and agent nodes as supervised OS
+processes (:mod:`app.live.supervisor`), the recorder of the session folder
+(:mod:`app.live.recorder`) and the rerun viewer; then report.
 
-``empathic online`` runs a live online-learning session: the game, the reaction (frame
-source) and the agent as three OS processes talking over zenoh on this machine, supervised
-(:mod:`app.live.supervisor`), and records the session folder (:mod:`app.live.recorder`):
-``config.json``, ``steps.csv``, ``predictions.jsonl``, ``belief.csv``, ``events.log`` and
-``session.rrd`` (rerun). Everything that can be checked - the options, the level, the model,
-the prior, the frame source's file or binary, the output folder - is checked before any
-process starts.
-
-Its own zenoh session is the session's hub (a router) on a unix socket inside the run folder
-(no TCP port at all unless ``--port`` asks for one on 127.0.0.1); every node is a client of it
-and listens nowhere, so only this user's processes can join. ``empathic node NAME`` runs one
-node alone, e.g. on another machine, with the same ``--session`` and bus options
-(docs/protocol.md).
+What a study adds (``--store``, ``--lsl``) comes in as :class:`StudyHooks` from the command:
+this module may import the shared plumbing at ``app/`` top level, ``app.live``, the bridges and
+the domain packages; never ``app.study`` (which sits above the live session) nor a command.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
-import importlib
-import importlib.metadata
 import json
 import os
-import platform
 import re
 import shutil
-import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 import urllib.parse
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from app.argtypes import POSITIVE_INT, SEED, float_in, int_in
+from app.argtypes import Source
 from app.errors import EXIT_INTERRUPTED, EXIT_OK, EXIT_VERDICT, CommandError
+from app.live.nodes import (
+    ParseError,
+    RaisingParser,
+    Stop,
+    jsonable,
+    node_module,
+    node_parser,
+    options_of,
+    versions,
+)
+from app.live.prior import read_prior
+from robotaxi.level import level_file
 
-NODES = ("game", "reaction", "agent")
-STUDY_STEP_PERIOD = 0.75
-TIME_SCALE = float_in(0.0, 1000.0, lo_open=True)
 START_TIMEOUT = 120.0  # real seconds for the agent and reaction nodes to come up (torch import)
+
+
 END_TIMEOUT = 15.0  # real seconds for the nodes to exit by themselves after the last step
+
+
 DEFAULT_RESTARTS = 3
-
-
-# --- option types --------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Source:
-    """``--source KIND[:ARG]``."""
-
-    kind: str
-    arg: str | None = None
-
-    def __str__(self) -> str:
-        return self.kind if self.arg is None else f"{self.kind}:{self.arg}"
-
-
-def parse_source(text: str) -> Source:
-    """``--source KIND[:ARG]`` split; checked by ``reaction.sources.parse_source`` (the
-    reaction node's own rules) before the session starts."""
-    if not text.strip():
-        raise argparse.ArgumentTypeError("empty; use sim, flat, replay:FILE.csv, ... (see --help)")
-    kind, sep, arg = text.partition(":")
-    return Source(kind.strip().lower(), arg if sep else None)
-
-
-def session_id(text: str) -> str:
-    from app.live.protocol import check_session_id
-
-    try:
-        return check_session_id(text)
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
-
-
-def add_common_options(p: argparse.ArgumentParser, *, online: bool = False) -> None:
-    """The options every node takes (``empathic online`` takes all but the bus ones)."""
-    from app.live.bus import add_bus_options
-
-    p.add_argument(
-        "--session",
-        type=session_id,
-        required=not online,
-        default=None,
-        metavar="ID",
-        help="the session id: one key chunk, the same for every node of a session"
-        + (" (default: the --out folder's name)" if online else ""),
-    )
-    p.add_argument(
-        "--time-scale",
-        type=TIME_SCALE,
-        default=1.0,
-        metavar="X",
-        help="run the session clock X times faster than real time (default 1; e.g. 20 for"
-        " tests); everything else behaves as in real time",
-    )
-    p.add_argument("--seed", type=SEED, default=0, metavar="N", help="seed (default 0)")
-    if not online:
-        add_bus_options(p)
-
-
-# --- registration --------------------------------------------------------------------------
-
-
-def register(commands: argparse._SubParsersAction) -> None:
-    online = commands.add_parser(
-        "online",
-        help="the main job: a live session - the agent learns from facial reactions",
-        description="A live online-learning session: the Robotaxi agent drives while a"
-        " participant (by default a simulated one) watches; after each reward event the"
-        " agent updates its belief over the 6 reward rankings from the participant's facial"
-        " reaction, and acts on it at every step. Three processes (game, reaction, agent)"
-        " over zenoh on 127.0.0.1, supervised; the session is saved in --out (config.json,"
-        " steps.csv, predictions.jsonl, belief.csv, events.log, session.rrd for rerun)."
-        " Ctrl-C stops every process cleanly.",
-        epilog="At the studies' pace (0.75 s a step, 200 steps: 2.5 minutes):"
-        " empathic online. Fast: empathic online --headless --time-scale 20."
-        " View a session afterwards: rerun runs/<date-time>/session.rrd.",
-    )
-    online.add_argument(
-        "--source",
-        type=parse_source,
-        default=Source("sim"),
-        metavar="KIND[:ARG]",
-        help="where the facial reactions come from: sim (default: a simulated participant"
-        " reacting to the events), flat (one whose reactions carry no information: a"
-        " control), replay:FILE.csv (an OpenFace CSV at its own pace),"
-        " openface:PATH/TO/FeatureExtraction (OpenFace on the webcam), external (no reaction"
-        " node: frames from another program on the session's frames key, see"
-        " docs/protocol.md)",
-    )
-    online.add_argument(
-        "--model", default="default", metavar="default|PATH", help="the reaction mapping"
-    )
-    online.add_argument(
-        "--population",
-        default=None,
-        metavar="NAME|FILE",
-        help="with --source sim or flat: who the simulated participant is (a packaged"
-        " population - default, second - or a population file; docs/dataset.md)",
-    )
-    online.add_argument(
-        "--prior", default="uniform", metavar="uniform|FILE", help="the belief's prior"
-    )
-    online.add_argument(
-        "--policy",
-        choices=("map", "thompson"),
-        default=None,
-        help="act on the MAP ranking (default) or on one sampled from the posterior",
-    )
-    online.add_argument(
-        "--likelihood-weight",
-        type=float_in(0.0, 10.0),
-        default=None,
-        metavar="W",
-        help="each event moves the belief by W times its log-likelihood (the agent's default:"
-        " 1; below 1 tempers one person's correlated events)",
-    )
-    online.add_argument(
-        "--level",
-        default="8x8-blank",
-        help="built-in level or a level JSON file (default 8x8-blank)",
-    )
-    online.add_argument(
-        "--steps",
-        type=POSITIVE_INT,
-        default=None,
-        metavar="N",
-        help="steps in the episode (default: the level's limit)",
-    )
-    online.add_argument(
-        "--step-period",
-        type=float_in(0.0, 60.0, lo_open=True),
-        default=STUDY_STEP_PERIOD,
-        metavar="SECONDS",
-        help=f"game seconds per step (default {STUDY_STEP_PERIOD}, the studies' pace)",
-    )
-    online.add_argument(
-        "--pickup-period",
-        type=float_in(0.0, 60.0, lo_open=True),
-        default=None,
-        metavar="SECONDS",
-        help="game seconds a step that took an object stays on screen (default: --step-period;"
-        " the stage-1 replays: --step-period 0.79 --pickup-period 1.17)",
-    )
-    online.add_argument(
-        "--lockstep",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="run on game time alone, so that the same --seed gives the same session at any"
-        " --time-scale and on any machine: a step waits for its action, the agent for the"
-        " frames (default: on for sim, flat and replay sources; a webcam cannot wait)",
-    )
-    online.add_argument(
-        "--headless", action="store_true", help="no game window and no rerun viewer"
-    )
-    add_common_options(online, online=True)
-    online.add_argument(
-        "--out",
-        type=Path,
-        default=None,
-        metavar="DIR",
-        help="the session folder, new or empty (default runs/<date-time>/)",
-    )
-    online.add_argument(
-        "--force", action="store_true", help="write into a non-empty --out, replacing its files"
-    )
-    online.add_argument(
-        "--serve",
-        action="store_true",
-        help="serve the rerun web viewer on 127.0.0.1 (its address is printed); it stays up"
-        " after the session until Ctrl-C",
-    )
-    online.add_argument(
-        "--port",
-        type=int_in(1, 65535),
-        default=None,
-        help="the zenoh port on 127.0.0.1 the nodes meet at (default: a free one; printed,"
-        " and in config.json, for an external frame source)",
-    )
-    online.add_argument(
-        "--wait-for-source",
-        action="store_true",
-        help="with --source external: start the episode only once the frame source has"
-        " declared alive/reaction (docs/protocol.md), so that it sees every step",
-    )
-    online.add_argument(
-        "--restart-reaction",
-        type=int_in(0, 1000),
-        default=DEFAULT_RESTARTS,
-        metavar="N",
-        help=f"restart a reaction node that died up to N times (default {DEFAULT_RESTARTS})",
-    )
-    online.add_argument(
-        "--store",
-        type=Path,
-        default=None,
-        metavar="PATH",
-        help="also record the session into this study store (SQLite; created if absent): the"
-        " agent logs every message it consumed, in its order, so `empathic replay"
-        " PATH#SESSION` reproduces its beliefs exactly",
-    )
-    online.add_argument(
-        "--participant",
-        default=None,
-        metavar="ID",
-        help="with --store: whose session it is (default 'sim' for a simulated source; a"
-        " real participant must be in the store with consent)",
-    )
-    online.add_argument(
-        "--lsl",
-        action="store_true",
-        help="also publish the frames, the game's steps and events, and the belief as Lab"
-        " Streaming Layer outlets (empathic-frames, empathic-markers, empathic-belief), so"
-        ' LabRecorder records them with a lab\'s other streams (pip install "empathic[lsl]")',
-    )
-    online.add_argument(
-        "--lsl-wait",
-        type=float_in(0.0, 3600.0),
-        default=0.0,
-        metavar="SECONDS",
-        help="with --lsl: before the nodes start, wait up to SECONDS for a recorder (e.g."
-        " LabRecorder) to subscribe to all three streams (default 0: do not wait)",
-    )
-    online.set_defaults(run=_online)
-
-    node = commands.add_parser(
-        "node",
-        help="run one node of a live session alone (game, reaction, agent, recorder, hub)",
-        description="Run one node of a live session in this process, e.g. on another machine:"
-        " start the hub where every machine can reach it (--listen tcp/LAN-ADDRESS:7447),"
-        " then every other node with the same --session and --connect to the hub (a node"
-        " that only connects is a zenoh client and listens nowhere). --tls DIR (empathic"
-        " keys) admits only the session's certified nodes, each to its role's keys."
-        " 'empathic node NAME --help' lists the node's options. The recorder writes a"
-        " session folder (--out DIR) from the bus.",
-        add_help=True,
-    )
-    node.add_argument(
-        "node_name",
-        choices=(*NODES, "recorder", "hub"),
-        metavar="NAME",
-        help="game, reaction, agent, recorder, or hub (the router the others connect to"
-        " across machines)",
-    )
-    node.add_argument(
-        "node_args", nargs=argparse.REMAINDER, metavar="...", help="the node's options"
-    )
-    node.set_defaults(run=_node)
-
-
-# --- node parsers --------------------------------------------------------------------------
-
-
-class _ParseError(Exception):
-    pass
-
-
-class _RaisingParser(argparse.ArgumentParser):
-    """A node's parser for checking a command line in-process (raises, never exits)."""
-
-    def error(self, message: str):  # type: ignore[override]
-        raise _ParseError(message)
-
-    def exit(self, status: int = 0, message: str | None = None):  # type: ignore[override]
-        raise _ParseError(message or f"exit {status}")
-
-
-def node_module(name: str) -> Any:
-    """The module of node ``name`` (imported on first use: the CLI must start without it)."""
-    try:
-        return importlib.import_module(f"app.live.{name}_node")
-    except ModuleNotFoundError as e:
-        if e.name == f"app.live.{name}_node":
-            raise CommandError(f"node {name}", "this node is not installed") from None
-        raise
-
-
-def node_parser(name: str, cls: type = argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """The full parser of ``empathic node NAME``: the common options and the node's own."""
-    p = cls(prog=f"empathic node {name}", description=f"The {name} node of a live session.")
-    p.set_defaults(bus_role=name)  # the certificate a --tls node presents is its role's
-    add_common_options(p)
-    if name == "recorder":
-        add_recorder_arguments(p)
-    else:
-        node_module(name).add_arguments(p)
-    return p
-
-
-def add_recorder_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--out",
-        type=Path,
-        required=True,
-        metavar="DIR",
-        help="the session folder to write (new or empty)",
-    )
-    p.add_argument("--force", action="store_true", help="write into a non-empty --out")
-    p.add_argument(
-        "--level",
-        default="8x8-blank",
-        help="the session's level: for the true ranking (tau) and the game frames",
-    )
-
-
-def _options_of(p: argparse.ArgumentParser) -> set[str]:
-    return {s for a in p._actions for s in a.option_strings}
-
-
-# --- empathic node NAME --------------------------------------------------------------------
-
-
-def _node(args: argparse.Namespace) -> int:
-    from app.cli import Parser
-    from app.live.supervisor import die_with_parent
-
-    die_with_parent()  # started by `empathic online`: go when it goes, even on kill -9
-    from app.live.bus import bus_config_from_args
-
-    parser = node_parser(args.node_name, Parser)
-    ns = parser.parse_args(args.node_args)
-    bus_config_from_args(ns)  # the bus options are usage errors, before a node opens anything
-    if args.node_name == "recorder":
-        return _run_recorder(ns)
-    module = node_module(args.node_name)
-    return int(module.run(ns) or 0)
-
-
-# --- validation (before any process starts) -------------------------------------------------
 
 
 def _default_out() -> Path:
@@ -452,7 +127,7 @@ def _check_model(spec: str) -> Path | None:
 
 def _check_prior(spec: str) -> Path | None:
     """The agent's own reading of ``--prior``; returns the prior file, if one."""
-    node_module("agent").read_prior(spec)  # raises a known error naming the file
+    read_prior(spec)  # raises a known error naming the file
     return None if spec == "uniform" else Path(spec)
 
 
@@ -461,11 +136,6 @@ def _window_possible() -> bool:
     if not sys.platform.startswith("linux") or os.environ.get("SDL_VIDEODRIVER"):
         return True
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
-
-
-def _level_file(spec: str) -> Path | None:
-    p = Path(spec)
-    return p if p.suffix == ".json" or p.exists() else None
 
 
 PASSED = {  # online option -> (the node flag, how to give it), if the node takes that flag
@@ -498,6 +168,8 @@ class Plan:
 
 
 SOCKET_FILE = "zenoh.sock"
+
+
 _UNIX_PATH_MAX = 100  # sun_path holds 108 bytes on Linux, 104 on macOS
 
 
@@ -519,7 +191,19 @@ def _bus_args(socket_path: Path) -> list[str]:
     return ["--mode", "client", "--connect", f"unixsock-stream/{socket_path}"]
 
 
-def plan_session(args: argparse.Namespace) -> Plan:
+@dataclass(frozen=True)
+class StudyHooks:
+    """What a study adds to a live session, given by the command that runs it
+    (:func:`app.study.online.session_hooks`): ``--store`` - the session joins the study's
+    session store - and ``--lsl`` - its streams are mirrored to Lab Streaming Layer."""
+
+    default_participant: Callable[[str], str | None]  # (source kind) -> participant id
+    check_store: Callable[..., str | None]  # (store, participant, source kind, out=, inputs=)
+    finish_store: Callable[..., Any]  # (store, participant, out, interrupted=) -> (number,...)
+    lsl_mirror: Callable[..., Any]  # (session, time_scale=) -> a mirror of the streams
+
+
+def plan_session(args: argparse.Namespace, study: StudyHooks | None = None) -> Plan:
     """Check every input and option of ``empathic online``; raises CommandError."""
     from app.live.recorder import SESSION_FILES
     from app.outputs import check_output_dir
@@ -546,7 +230,7 @@ def plan_session(args: argparse.Namespace) -> Plan:
     args.lockstep = _lockstep(args.source, args.lockstep)
     prior_file = _check_prior(args.prior)
     model_file = _check_model(args.model)
-    inputs = [_level_file(args.level), source_file, prior_file, model_file]
+    inputs = [level_file(args.level), source_file, prior_file, model_file]
     inputs.append(_check_population(args.population, args.source))
     check_output_dir(out, SESSION_FILES, inputs=inputs, force=args.force, what="session folder")
     session = args.session or _session_from_folder(out)
@@ -560,8 +244,8 @@ def plan_session(args: argparse.Namespace) -> Plan:
     node_options: dict[str, dict[str, Any]] = {}
     taken: set[str] = set()
     for name in nodes:
-        parser = node_parser(name, _RaisingParser)
-        known = _options_of(parser)
+        parser = node_parser(name, RaisingParser)
+        known = options_of(parser)
         argv = [
             "--session",
             session,
@@ -582,20 +266,20 @@ def plan_session(args: argparse.Namespace) -> Plan:
             argv += ["--wait-for", "agent,reaction" if waits else "agent"]
         try:
             ns = parser.parse_args(argv)
-        except _ParseError as e:
+        except ParseError as e:
             raise CommandError(f"the {name} node", str(e)) from None
         check = getattr(node_module(name), "check_args", None)
         if check is not None:  # a node's own checks of its options, if it has any
             check(ns)
         if name == "agent" and getattr(args, "store", None) is not None:
-            from app.study.replay import INPUTS_FILE
+            from app.live.input_log import INPUTS_FILE
 
             argv += ["--record-inputs", str(out / INPUTS_FILE)]
             if args.force:  # checked above as one of the session folder's files
                 argv.append("--force")
             ns = parser.parse_args(argv)
         node_args[name] = argv
-        node_options[name] = {k: _jsonable(v) for k, v in vars(ns).items()}
+        node_options[name] = {k: jsonable(v) for k, v in vars(ns).items()}
     for dest in ("policy", "source", "model", "prior"):  # options that must reach a node
         given = getattr(args, dest)
         if dest == "source" and args.source.kind == "external":
@@ -603,10 +287,10 @@ def plan_session(args: argparse.Namespace) -> Plan:
         if given is not None and dest not in taken and _non_default(args, dest):
             raise CommandError(f"--{dest}", "no node of this session takes this option")
     if getattr(args, "store", None) is not None:  # last: a store it creates is kept only now
-        from app.study.replay import check_online_store, default_online_participant
-
-        pid = args.participant or default_online_participant(args.source.kind)
-        args.participant = check_online_store(
+        if study is None:
+            raise CommandError("--store", "this session runs without a study")
+        pid = args.participant or study.default_participant(args.source.kind)
+        args.participant = study.check_store(
             args.store, pid, args.source.kind, out=out, inputs=inputs
         )
     return Plan(out, session, args.port, socket_path, level, node_args, node_options)
@@ -647,24 +331,6 @@ def _free_port() -> int:
     return free_loopback_port()
 
 
-def _jsonable(v: Any) -> Any:
-    if isinstance(v, Path | Source):
-        return str(v)
-    if isinstance(v, tuple | list):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, str | int | float | bool) or v is None:
-        return v
-    return str(v)
-
-
-def _versions() -> dict[str, str]:
-    out = {"python": platform.python_version(), "platform": platform.platform()}
-    for dist in ("empathic", "eclipse-zenoh", "rerun-sdk", "numpy", "torch", "pygame"):
-        with contextlib.suppress(importlib.metadata.PackageNotFoundError):
-            out[dist] = importlib.metadata.version(dist)
-    return out
-
-
 def _config(args: argparse.Namespace, plan: Plan, serve: dict[str, Any] | None) -> dict[str, Any]:
     from app.live.recorder import STEPS_COLUMNS, true_hypothesis
     from belief import HYPOTHESES
@@ -674,7 +340,7 @@ def _config(args: argparse.Namespace, plan: Plan, serve: dict[str, Any] | None) 
         "session": plan.session,
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "command": ["empathic", *sys.argv[1:]] if sys.argv else [],
-        "options": {k: _jsonable(v) for k, v in vars(args).items() if k != "run"},
+        "options": {k: jsonable(v) for k, v in vars(args).items() if k != "run"},
         "seeds": {n: plan.node_options[n].get("seed") for n in plan.node_options},
         "zenoh": {"listen": list(_hub_endpoints(plan)), "port": plan.port},
         "nodes": {n: ["empathic", "node", n, *a] for n, a in plan.node_args.items()},
@@ -683,38 +349,8 @@ def _config(args: argparse.Namespace, plan: Plan, serve: dict[str, Any] | None) 
         "true_hypothesis": None if truth is None else truth.index,
         "steps_columns": list(STEPS_COLUMNS),
         "viewer": serve,
-        "versions": _versions(),
+        "versions": versions(),
     }
-
-
-# --- empathic online -----------------------------------------------------------------------
-
-
-class _Stop:
-    """Set by SIGINT/SIGTERM: the supervisor's loops look at it."""
-
-    def __init__(self) -> None:
-        self.signal: str | None = None
-
-    def __call__(self) -> bool:
-        return self.signal is not None
-
-    def install(self) -> Any:
-        if threading.current_thread() is not threading.main_thread():
-            return lambda: None
-        previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-
-        def handler(signum: int, _frame: Any) -> None:
-            self.signal = signal.Signals(signum).name
-
-        for s in previous:
-            signal.signal(s, handler)
-
-        def restore() -> None:
-            for s, h in previous.items():
-                signal.signal(s, h)
-
-        return restore
 
 
 class _Interrupted(Exception):
@@ -726,7 +362,7 @@ def _rerun_binary() -> str | None:
     return str(here) if here.is_file() else shutil.which("rerun")
 
 
-def _wait_port(port: int, timeout: float, stop: _Stop) -> bool:
+def _wait_port(port: int, timeout: float, stop: Stop) -> bool:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline and not stop():
         with socket.socket() as s:
@@ -737,15 +373,15 @@ def _wait_port(port: int, timeout: float, stop: _Stop) -> bool:
     return False
 
 
-def _online(args: argparse.Namespace) -> int:
+def run_online(args: argparse.Namespace, study: StudyHooks | None = None) -> int:
     from app.live.protocol import Keys
     from app.live.recorder import SessionRecorder
     from app.live.supervisor import NodeFailed, NodeSpec, Supervisor
     from app.live.viz import SessionViz, has_display
     from app.outputs import write_text
 
-    plan = plan_session(args)  # everything checked: nothing has started yet
-    lsl = _lsl_mirror(args, plan)  # pylsl missing is a clear error before anything starts
+    plan = plan_session(args, study)  # everything checked: nothing has started yet
+    lsl = _lsl_mirror(args, plan, study)  # pylsl missing is a clear error before anything starts
     keys = Keys(plan.session)
     # A live viewer: --serve (web, on 127.0.0.1), or a native window when a display exists
     # (started here bound to 127.0.0.1: rr.spawn's viewer would listen on every interface).
@@ -753,7 +389,7 @@ def _online(args: argparse.Namespace) -> int:
     rerun_bin = _rerun_binary() if args.serve or native else None
     if args.serve and rerun_bin is None:
         raise CommandError("--serve", "the rerun program is not installed (pip install rerun-sdk)")
-    stop = _Stop()
+    stop = Stop()
     restore = stop.install()
     env = dict(os.environ)  # the children's, before anything here sets a variable
     helpers = Supervisor(log=lambda line: None, env=env)
@@ -863,24 +499,24 @@ def _online(args: argparse.Namespace) -> int:
                 recorder.close()
                 _print_summary(plan, recorder)
                 if getattr(args, "store", None) is not None:
-                    _store_session(args, plan, stop() or not completed)
+                    _store_session(args, plan, stop() or not completed, study)
             if lsl is not None:
                 lsl.close()
                 print(lsl.summary(), file=sys.stderr)
             restore()
 
 
-def _lsl_mirror(args: argparse.Namespace, plan: Plan) -> Any:
+def _lsl_mirror(args: argparse.Namespace, plan: Plan, study: StudyHooks | None) -> Any:
     if not getattr(args, "lsl", False):
         if getattr(args, "lsl_wait", 0.0):
             raise CommandError("--lsl-wait", "only with --lsl")
         return None
-    from app.study.lsl import LslMirror
+    if study is None:
+        raise CommandError("--lsl", "this session runs without a study")
+    return study.lsl_mirror(plan.session, time_scale=args.time_scale)
 
-    return LslMirror(plan.session, time_scale=args.time_scale)
 
-
-def _wait_lsl(args: argparse.Namespace, lsl: Any, log: Any, stop: _Stop) -> None:
+def _wait_lsl(args: argparse.Namespace, lsl: Any, log: Any, stop: Stop) -> None:
     log(lsl.describe())
     print(lsl.describe(), file=sys.stderr)
     if args.lsl_wait > 0:
@@ -891,17 +527,18 @@ def _wait_lsl(args: argparse.Namespace, lsl: Any, log: Any, stop: _Stop) -> None
         log("LSL: every stream has a consumer" if ok else "LSL: starting without a consumer")
 
 
-def _store_session(args: argparse.Namespace, plan: Plan, interrupted: bool) -> None:
-    from app.study.replay import finish_online_store
-
-    stored = finish_online_store(args.store, args.participant, plan.out, interrupted=interrupted)
+def _store_session(
+    args: argparse.Namespace, plan: Plan, interrupted: bool, study: StudyHooks | None
+) -> None:
+    assert study is not None  # plan_session refused --store without it
+    stored = study.finish_store(args.store, args.participant, plan.out, interrupted=interrupted)
     if stored is not None:
         print(
             f"stored as {args.store}#{stored[0]} (replay: empathic replay {args.store}#{stored[0]})"
         )
 
 
-def _supervise(args, plan: Plan, sup, recorder, stop: _Stop, NodeSpec, NodeFailed) -> int:
+def _supervise(args, plan: Plan, sup, recorder, stop: Stop, NodeSpec, NodeFailed) -> int:
     """Start the nodes (agent and reaction first, the game once they are alive), watch them
     until the episode ends, let them exit; returns the exit code."""
     specs = {
@@ -999,73 +636,3 @@ def _print_summary(plan: Plan, recorder: Any) -> None:
         f" {s['predictions']} predictions{late}, {s['fallbacks']} fallbacks{dropped};"
         f" saved in {plan.out}"
     )
-
-
-# --- the recorder node ---------------------------------------------------------------------
-
-
-def _run_recorder(args: argparse.Namespace) -> int:
-    """``empathic node recorder``: record a session from the bus until it ends (or a signal)."""
-    from app.live.bus import bus_config_from_args, open_session
-    from app.live.protocol import Keys
-    from app.live.recorder import SESSION_FILES, SessionRecorder
-    from app.live.viz import SessionViz
-    from app.outputs import check_output_dir, write_text
-    from robotaxi.level import load_level
-
-    level = load_level(args.level)
-    out = check_output_dir(
-        args.out,
-        SESSION_FILES,
-        inputs=[_level_file(args.level)],
-        force=args.force,
-        what="session folder",
-    )
-    bus = bus_config_from_args(args)
-    keys = Keys(args.session)
-    config = {
-        "session": args.session,
-        "recorder": True,
-        "options": {k: _jsonable(v) for k, v in vars(args).items() if k != "run"},
-        "versions": _versions(),
-    }
-    # The bus first: a session that cannot open must leave no folder behind.
-    zsession = open_session(bus)
-    stop = _Stop()
-    restore = stop.install()
-    recorder = None
-    declared: list[Any] = []
-    try:
-        write_text(out / "config.json", json.dumps(config, indent=1) + "\n")
-        recorder = SessionRecorder(
-            out,
-            args.session,
-            level=level,
-            time_scale=args.time_scale,
-            viz=SessionViz(args.session, out / "session.rrd", level=level),
-        )
-        declared.append(zsession.declare_subscriber(keys.all, recorder.on_sample))
-        declared.append(
-            zsession.liveliness().declare_subscriber(
-                keys.alive_all, recorder.on_liveliness, history=True
-            )
-        )
-        recorder.log.write(f"recorder of session {args.session} up")
-        while not stop() and not recorder.ended.wait(0.1):
-            pass
-        if recorder.ended.is_set():
-            # The agent's last belief follows the end: wait for it to go (or 5 s).
-            deadline = time.monotonic() + 5.0
-            while "agent" in recorder.alive and time.monotonic() < deadline and not stop():
-                time.sleep(0.05)
-    finally:
-        for d in reversed(declared):
-            with contextlib.suppress(Exception):
-                d.undeclare()
-        with contextlib.suppress(Exception):
-            zsession.close()
-        if recorder is not None:
-            recorder.close()
-        restore()
-    print(f"recorded {recorder.summary()['steps']} steps in {out}")
-    return EXIT_INTERRUPTED if stop() and not recorder.ended.is_set() else EXIT_OK

@@ -24,8 +24,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from app.argtypes import SEED, int_in
+from app.argtypes import SEED, TIME_SCALE, int_in
 from app.errors import EXIT_INTERRUPTED, EXIT_OK, CommandError, warn
+from app.live.input_log import TOPICS
 
 MAX_SESSION = 2**63 - 1  # SQLite's largest integer: a session number beyond it cannot exist
 SESSION_NUMBER = int_in(1, MAX_SESSION)
@@ -103,8 +104,6 @@ def register(commands: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--live-session", default="replay", metavar="ID", help="--realtime: the zenoh session id"
     )
-    from app.cmd_online import TIME_SCALE
-
     p.add_argument(
         "--time-scale",
         type=TIME_SCALE,
@@ -221,7 +220,7 @@ def _messages(store: Any, episode_id: int, where: str) -> list[tuple[str, bytes,
         raise rp.ReplayError(f"{where}: a stored agent message is damaged ({e})") from None
     for i, (topic, payload, wall) in enumerate(rows):
         ok = (
-            topic in rp.TOPICS
+            topic in TOPICS
             and isinstance(payload, bytes)
             and isinstance(wall, int | float)
             and not isinstance(wall, bool)
@@ -236,7 +235,7 @@ def _messages(store: Any, episode_id: int, where: str) -> list[tuple[str, bytes,
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.live.agent_node import read_prior
+    from app.live.prior import read_prior
     from app.outputs import check_output_dir
     from app.study import replay as rp
     from reaction.mapping import is_default_name, load_model
@@ -314,7 +313,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _trained_labels(args: argparse.Namespace, model: Any) -> set[str]:
     """'participant/episode' labels of the dataset's episodes the mapping trained on."""
-    from app.cmd_train import trained_episodes
+    from app.offline.holdout import trained_episodes
     from reaction.dataset import Dataset
 
     return {f"{p}/{e}" for p, e in trained_episodes(model, Dataset.open(args.source))}
