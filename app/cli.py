@@ -23,6 +23,7 @@ from app.commands import (
     forget,
     keys,
     online,
+    proxy,
     replay,
     robotaxi,
     study,
@@ -70,6 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
     replay.register(commands)
     collect.register(commands)
     keys.register(commands)
+    proxy.register(commands)
     return parser
 
 
