@@ -148,6 +148,8 @@ CASES: dict[str, tuple[list[str], list[str]]] = {
     "node recorder --seed -1": (RECORDER, ["--seed", "-1"]),
     "keys issue --days 0": (KEYS_ISSUE, ["--days", "0"]),
     "keys issue --days 1e4": (KEYS_ISSUE, ["--days", "10000"]),
+    "proxy run --seed -1": (["proxy", "run", "{out}", "--proxy", "x"], ["--seed", "-1"]),
+    "proxy run --steps 0": (["proxy", "run", "{out}", "--proxy", "x"], ["--steps", "0"]),
 }  # fmt: skip
 
 
@@ -212,7 +214,7 @@ def test_the_table_covers_every_ranged_option_of_every_sub_command():
     covered = set()
     for argv, bad in CASES.values():
         command = " ".join(w for w in argv[:2] if not w.startswith(("-", "{")))
-        if argv[0] not in ("robotaxi", "model", "face", "node", "keys"):
+        if argv[0] not in ("robotaxi", "model", "face", "node", "keys", "proxy"):
             command = argv[0]
         covered.update(f"{command} {o}" for o in bad if o.startswith("--"))
     found = _ranged_options()
