@@ -15,6 +15,7 @@ from collections.abc import Sequence
 
 from app.argtypes import Parser
 from app.commands import (
+    annotate,
     collect,
     dataset,
     evaluate,
@@ -72,6 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
     collect.register(commands)
     keys.register(commands)
     proxy.register(commands)
+    annotate.register(commands)
     return parser
 
 

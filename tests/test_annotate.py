@@ -1,0 +1,278 @@
+"""`empathic annotate`: key scripts on a simulated episode, annotations.csv, agreement, resume."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.study.annotation import (
+    KEYS,
+    TRACKS,
+    Annotation,
+    cohen_kappa,
+    parse_script,
+    runs,
+    tracks_from_values,
+)
+from reaction.dataset import read_annotations
+
+TRACK_KEY = {a.split(":")[1]: k for k, a in KEYS.items() if a.startswith("toggle:")}
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory):
+    """A small simulated dataset (2 participants x 2 episodes); the simulator's own
+    annotations.csv files are moved aside as the reference."""
+    from app.bridges.stage1 import SimulationConfig, simulate_dataset
+
+    root = tmp_path_factory.mktemp("annotate") / "ds"
+    simulate_dataset(root, SimulationConfig(participants=2, episodes=2, pool=2, seed=7))
+    ref = root.parent / "reference"
+    for csv in root.glob("*/*/annotations.csv"):
+        target = ref / csv.parent.parent.name / csv.parent.name / "annotations.csv"
+        target.parent.mkdir(parents=True)
+        shutil.move(csv, target)
+    return root, ref
+
+
+def script_for(values: np.ndarray) -> str:
+    """The key script that marks these values: each track's onset and offset, frame by frame."""
+    tracks = tracks_from_values(values)
+    n = len(values)
+    lines = []
+    for name in TRACKS:
+        for a, b in runs(tracks[name]):
+            lines.append((a, f"f{a} {TRACK_KEY[name]}"))
+            if b < n:
+                lines.append((b, f"f{b} {TRACK_KEY[name]}"))
+    lines.sort()
+    return "# made from the simulator's intervals\n" + "\n".join(t for _, t in lines) + "\n"
+
+
+def episode_copy(sim, tmp_path, name="ds"):
+    root, _ = sim
+    copy = tmp_path / name
+    shutil.copytree(root, copy)
+    return copy
+
+
+def test_scripted_annotations_round_trip_into_the_simulators_file(sim, tmp_path, cli):
+    _root, ref = sim
+    ds = episode_copy(sim, tmp_path)
+    for csv in sorted(ref.glob("*/*/annotations.csv")):
+        rel = csv.relative_to(ref).parent
+        _, _, values = read_annotations(csv)
+        script = tmp_path / f"{rel.parts[0]}-{rel.parts[1]}.keys"
+        script.write_text(script_for(values))
+        code, out, err = cli("annotate", "open", ds / rel, "--annotator", "sim",
+                             "--script", script, "--headless")  # fmt: skip
+        assert code == 0, err
+        assert (ds / rel / "annotations.csv").read_bytes() == csv.read_bytes()
+    code, out, err = cli("dataset", "check", ds)
+    assert code == 0, out + err
+
+
+def test_train_with_scripted_annotations_matches_the_simulators(sim, tmp_path, cli):
+    _root, ref = sim
+    ours = episode_copy(sim, tmp_path, "ours")
+    theirs = episode_copy(sim, tmp_path, "theirs")
+    for csv in ref.glob("*/*/annotations.csv"):
+        rel = csv.relative_to(ref).parent
+        shutil.copy(csv, theirs / rel / "annotations.csv")
+        _, _, values = read_annotations(csv)
+        script = tmp_path / "k.keys"
+        script.write_text(script_for(values))
+        assert cli("annotate", "open", ours / rel, "--annotator", "a", "--script", script,
+                   "--headless")[0] == 0  # fmt: skip
+    summaries = []
+    for ds in (ours, theirs):
+        model = tmp_path / f"{ds.name}.pt"
+        code, _out, err = cli("train", ds, "--out", model, "--max-epochs", "1",
+                             "--epoch-windows", "64")  # fmt: skip
+        assert code == 0, err
+        summaries.append(json.loads(Path(f"{model}.summary.json").read_text())["metadata"])
+    assert summaries[0]["history"] == summaries[1]["history"]
+
+
+def test_kappa_of_identical_annotators_is_1_and_of_a_shuffled_one_lower(sim, tmp_path, cli):
+    _root, ref = sim
+    ds = episode_copy(sim, tmp_path)
+    rel = Path("P01/episode_1")
+    _, _, values = read_annotations(ref / rel / "annotations.csv")
+    rng = np.random.default_rng(0)
+    shuffled = values[rng.permutation(len(values))]
+    for name, v in (("ann", values), ("bob", values), ("eve", shuffled)):
+        script = tmp_path / f"{name}.keys"
+        script.write_text(script_for(v))
+        assert cli("annotate", "open", ds / rel, "--annotator", name, "--script", script,
+                   "--headless", "--csv", tmp_path / f"{name}.csv")[0] == 0  # fmt: skip
+    code, out, _ = cli("annotate", "agreement", ds / rel, "--annotators", "ann", "bob", "--json")
+    assert code == 0 and all(k == 1.0 for k in json.loads(out)["kappa"].values())
+    code, out, _ = cli("annotate", "agreement", ds / rel, "--annotators", "ann", "eve", "--json")
+    kappa = json.loads(out)["kappa"]
+    marked = [g for g in ("smile", "positive", "negative") if values[:, 0].any()]
+    assert code == 0 and all(kappa[g] < 0.5 for g in marked)
+
+
+def test_cohen_kappa_known_values():
+    a = np.array([1, 1, 0, 0, 1, 0, 1, 0], dtype=bool)
+    assert cohen_kappa(a, a) == 1.0
+    assert cohen_kappa(a, ~a) == -1.0
+    assert cohen_kappa(np.zeros(5, bool), np.zeros(5, bool)) == 1.0
+
+
+def test_toggle_opens_closes_and_undo_restores():
+    ann = Annotation(100)
+    ann.toggle("smile", 10)
+    assert runs(ann.tracks["smile"]) == [(10, 100)]
+    ann.toggle("smile", 20)
+    assert runs(ann.tracks["smile"]) == [(10, 20)]
+    ann.toggle("smile", 50)
+    ann.toggle("smile", 60)
+    ann.toggle("smile", 30)  # opens up to the next interval
+    assert runs(ann.tracks["smile"]) == [(10, 20), (30, 60)]
+    ann.undo()
+    assert runs(ann.tracks["smile"]) == [(10, 20), (50, 60)]
+    for _ in range(10):
+        ann.undo()
+    assert not ann.tracks["smile"].any()
+    ann.apply("speed:up")
+    ann.apply("speed:up")
+    ann.apply("speed:up")
+    assert ann.speed == 2.0
+    for _ in range(6):
+        ann.apply("speed:down")
+    assert ann.speed == 0.25
+
+
+def test_undo_and_seek_keys_in_a_script(sim, tmp_path, cli):
+    ds = episode_copy(sim, tmp_path)
+    ep = ds / "P01" / "episode_1"
+    script = tmp_path / "s.keys"
+    script.write_text("f5 1\nf9 1\nf20 2\n. u\n. end\n. home right right\n")
+    code, _, err = cli("annotate", "open", ep, "--annotator", "x", "--script", script, "--headless")
+    assert code == 0, err
+    _, _, values = read_annotations(ep / "annotations.csv")
+    assert runs(values[:, 0] > 0) == [(5, 9)] and not values[:, 1].any()
+    work = json.loads((ep / "annotations.x.work.json").read_text())
+    assert work["frame"] == 2
+
+
+def test_killed_mid_script_resumes_to_the_same_result(sim, tmp_path, cli):
+    ds = episode_copy(sim, tmp_path)
+    ep = ds / "P01" / "episode_1"
+    script = tmp_path / "slow.keys"
+    lines = [f"f{10 * i} {1 + i % 7}\nwait 0.1" for i in range(1, 40)]
+    script.write_text("\n".join(lines) + "\n")
+    env = {**os.environ, "PYTHONPATH": os.getcwd(), "SDL_VIDEODRIVER": "dummy"}
+    args = [sys.executable, "-m", "app.cli", "annotate", "open", str(ep), "--annotator", "k",
+            "--script", str(script), "--headless", "--csv", str(tmp_path / "k.csv")]  # fmt: skip
+    proc = subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    work = ep / "annotations.k.work.json"
+    deadline = time.time() + 60
+    while time.time() < deadline:
+        if work.exists() and json.loads(work.read_text()).get("script_lines", 0) >= 10:
+            break
+        time.sleep(0.05)
+    proc.kill()
+    proc.wait()
+    done = json.loads(work.read_text())["script_lines"]
+    assert 10 <= done < 78 and not (tmp_path / "k.csv").exists()
+    proc = subprocess.run(args, env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and "resumed k's work" in proc.stdout, proc.stderr
+    code, _, err = cli("annotate", "open", ep, "--annotator", "whole", "--script", script,
+                       "--headless", "--csv", tmp_path / "whole.csv")  # fmt: skip
+    assert code == 0, err
+    assert (tmp_path / "k.csv").read_bytes() == (tmp_path / "whole.csv").read_bytes()
+
+
+def test_report_writes_both_figures_and_json(sim, tmp_path, cli):
+    _root, ref = sim
+    ds = episode_copy(sim, tmp_path)
+    for csv in ref.glob("*/*/annotations.csv"):
+        shutil.copy(csv, ds / csv.relative_to(ref))
+    code, out, err = cli("annotate", "report", ds, "--out", tmp_path / "fig", "--json")
+    assert code == 0, err
+    data = json.loads(out)
+    assert data["episodes"] == 4 and 0 < data["proportion"]["smile"] < 1
+    assert sum(data["events_around_onsets"]["counts"]) > 0
+    for tag in ("proportions", "onsets"):
+        assert (tmp_path / f"fig-{tag}.png").read_bytes()[:4] == b"\x89PNG"
+
+
+BAD_SCRIPTS = [
+    ("f10\n", "line 1: no key after the position"),
+    ("x10 1\n", "line 1: 'x10' is not a position"),
+    ("f1 1\nf2 smile\n", "line 2: unknown key 'smile'"),
+    ("wait forever\n", "line 1: 'forever' is not a number"),
+    ("wait 1000\n", "line 1: a wait must be 0 to 60 seconds"),
+    ("f99999999 1\n", "line 1: frame 99999999 >="),
+    ("9999s 1\n", "line 1: 9999 s is past the end"),
+]
+
+
+@pytest.mark.parametrize("text,message", BAD_SCRIPTS)
+def test_bad_script_lines_are_refused_with_the_file_and_line(sim, tmp_path, cli, text, message):
+    ds = episode_copy(sim, tmp_path)
+    ep = ds / "P01" / "episode_1"
+    script = tmp_path / "bad.keys"
+    script.write_text(text)
+    code, _, err = cli("annotate", "open", ep, "--annotator", "x", "--script", script,
+                       "--headless", "--csv", tmp_path / "o.csv")  # fmt: skip
+    assert code == 2 and f"{script}, line" in err and message in err, err
+    assert not (tmp_path / "o.csv").exists()
+
+
+@pytest.mark.parametrize(
+    "case",
+    ["missing episode", "not in a dataset", "unknown annotator", "bad annotator name",
+     "damaged work file", "existing csv", "store without --out", "no report data"],
+)  # fmt: skip
+def test_bad_inputs_follow_the_error_contract(sim, tmp_path, cli, case):
+    ds = episode_copy(sim, tmp_path)
+    ep = ds / "P01" / "episode_1"
+    script = tmp_path / "ok.keys"
+    script.write_text("f1 1\n")
+    base = ["annotate", "open", ep, "--annotator", "x", "--script", script, "--headless"]
+    if case == "missing episode":
+        args, want = ["annotate", "open", ds / "P01" / "episode_9", "--annotator", "x"], "no such"
+    elif case == "not in a dataset":
+        (tmp_path / "lonely").mkdir()
+        args, want = ["annotate", "open", tmp_path / "lonely", "--annotator", "x"], "not an episode"
+    elif case == "unknown annotator":
+        args = ["annotate", "agreement", ep, "--annotators", "nobody", "none"]
+        want = "no annotation work of annotator 'nobody'"
+    elif case == "bad annotator name":
+        args, want = [*base[:4], "../evil", *base[5:]], "not an annotator name"
+    elif case == "damaged work file":
+        (ep / "annotations.x.work.json").write_text("{not json")
+        args, want = base, "not an annotation work file"
+    elif case == "existing csv":
+        (ep / "annotations.csv").write_text("x")
+        args, want = base, "exists; use --force"
+    elif case == "store without --out":
+        args, want = ["annotate", "open", tmp_path / "s.db", "--episode-id", "1",
+                      "--annotator", "x"], "--out"  # fmt: skip
+    else:
+        args, want = ["annotate", "report", ds], "no episode of this dataset has"
+    code, _out, err = cli(*args)
+    assert code == 2 and err.startswith("empathic: error: ") and want in err, err
+
+
+def test_parse_script_accepts_the_documented_forms():
+    lines = parse_script("# c\nf3 1 p  # smile and positive\n1.5s space\n. page_down u\nwait 0\n",
+                         "s")  # fmt: skip
+    assert [(x.frame, x.seconds, x.keys) for x in lines] == [
+        (3, None, ("1", "p")),
+        (None, 1.5, ("space",)),
+        (None, None, ("page down", "u")),
+        (None, None, ()),
+    ]
