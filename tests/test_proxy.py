@@ -287,3 +287,185 @@ def test_bad_inputs(dataset, tmp_path, capsys, setup, args, message):
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.startswith("empathic: error: ") and message in err
+
+
+def test_mapping_row_default_model(dataset, tmp_path, capsys):
+    """--model default: the mapping's row scores the 17 truncated episodes the proxies saw,
+    recomputed the same way, and one participant's tau by hand (per-event path, MAP tau)."""
+    from dataclasses import replace
+
+    from app.bridges.evaluation import event_predictions, tau_trace
+    from app.study.proxy import mapping_taus, truncated
+    from belief import Belief
+    from reaction.features import extract
+    from reaction.mapping import load_model
+    from reaction.training import EpisodeData
+
+    steps = 40
+    source = Source(dataset)
+    materials = [source.material(p, SEED, steps) for p in source.participants]
+    answers = tmp_path / "answers.json"
+    script = tmp_path / "keys"
+    script.write_text(ranking_script([["A", "B", "C"]] * 17))
+    common = ["--seed", str(SEED), "--answers", str(answers)]
+    argv = ["proxy", "run", str(dataset), "--proxy", "p", "--steps", str(steps), "--script"]
+    assert main([*argv, str(script), *common]) == 0
+    capsys.readouterr()
+    assert main(["proxy", "report", str(dataset), "--model", "default", "--json", *common[2:]]) == 0
+    out = json.loads(capsys.readouterr().out)
+    rows = {r["proxy"]: r for r in out["rows"]}
+    assert out["proxies"] == 1 and out["bonferroni_threshold"] == pytest.approx(0.05)
+    model = load_model("default")
+    taus = mapping_taus(model, materials)
+    assert all(t is not None for t in taus.values())
+    assert rows["mapping"]["n"] == 17
+    assert rows["mapping"]["mean_tau"] == pytest.approx(np.mean(list(taus.values())))
+    # the truncated episodes: exactly the first `steps` steps, the truth from the whole episode
+    m = materials[0]
+    ref = next(r for r in source.dataset.episodes(m.pid) if r.name == m.episode)
+    full = ref.timeline()
+    assert len(m.timeline.steps) == steps < len(full.steps)
+    assert [e.t for e in m.timeline.events()] == [e.t for e in full.events() if e.t <= m.times[-1]]
+    # by hand: that participant's truncated events, each scored alone, a uniform belief
+    data = EpisodeData((m.pid, m.episode), extract(ref.frames(), model.features), m.timeline, None)
+    pred = event_predictions(model, data)
+    assert len(pred.objects) + pred.skipped == len(truncated(full, steps).events())
+    belief = Belief.uniform()
+    for obj, p in zip(pred.objects, pred.probs, strict=True):
+        belief.update(obj, p)
+    assert taus[m.pid] == pytest.approx(belief.tau(m.truth, ties="mean"))
+    assert taus[m.pid] == pytest.approx(tau_trace(replace(pred, truth=m.truth))["tau"])
+    source.close()
+
+
+# --- a store made by real collect runs ------------------------------------------------------------
+
+FAST = ["--headless", "--time-scale", "20", "--steps", "20", "--episodes", "1"]
+FACE_BOX_AT = (280, 0)  # where the astronaut's portrait sits in the 640x360 webcam clip
+
+
+def _face_clip(path: Path) -> Path:
+    """A webcam clip: scikit-image's astronaut (public domain) off the centre of a green frame,
+    so the detected face and the picture's centre are different crops."""
+    import cv2
+    from skimage.data import astronaut
+
+    img = np.zeros((360, 640, 3), np.uint8)
+    img[:] = (40, 160, 40)
+    x, y = FACE_BOX_AT
+    img[y : y + 360, x : x + 360] = cv2.resize(
+        cv2.cvtColor(astronaut(), cv2.COLOR_RGB2BGR), (360, 360), interpolation=cv2.INTER_AREA
+    )
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (640, 360))
+    for _ in range(120):
+        writer.write(img)
+    writer.release()
+    return path
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    """P01 and P02: simulated collection sessions; P03: a camera session on the clip, its
+    video kept with consent."""
+    folder = tmp_path_factory.mktemp("proxystore")
+    path = folder / "s.db"
+    for pid, seed in (("P01", 1), ("P02", 2)):
+        argv = ["collect", "--participant", pid, "--store", str(path), *FAST, "--seed", str(seed)]
+        assert main([*argv, "--source", "sim", "--practice-steps", "5"]) == 0
+    clip = _face_clip(folder / "webcam.mp4")
+    argv = ["collect", "--participant", "P03", "--store", str(path), *FAST, "--seed", "3"]
+    argv += ["--source", f"camera:{clip}", "--consent-video", "--practice-steps", "0"]
+    assert main(argv) == 0
+    return path
+
+
+def test_store_source_run_resume_report(store, tmp_path, capsys):
+    from app.study.store import Store
+
+    source = Source(store)
+    assert source.kind == "store" and source.participants == ["P01", "P02", "P03"]
+    materials = [source.material(p, SEED, 80) for p in source.participants]
+    with Store.open(store, create=False) as s:
+        for m in materials:
+            rows = [e for ses in s.sessions(m.pid) for e in s.episodes(ses["id"])]
+            paid = [e for e in rows if e["finished"] and e["kind"] != "practice"]
+            assert (
+                len(paid) == 1 and m.episode == f"session{paid[0]['session_id']}-{paid[0]['name']}"
+            )
+            stored = [st["state"] for st in s.steps(paid[0]["id"])]
+            assert m.states[1:] == stored and len(m.times) == len(stored) + 1 == 21
+            assert m.pickups == [st["obj"] for st in s.steps(paid[0]["id"])]
+    assert materials[2].video is not None and materials[0].video is None
+    source.close()
+    answers = tmp_path / "a.json"
+    script = tmp_path / "keys"
+    common = ["--seed", str(SEED), "--answers", str(answers)]
+    rankings = [["B", "A", "C"], ["A", "C", "B"], ["C", "A", "B"]]
+    script.write_text(ranking_script(rankings[:1], wait=5))  # runs out after one answer
+    argv = ["proxy", "run", str(store), "--proxy", "s", "--script", str(script), *common]
+    assert main(argv) == 0
+    first = Answers.open(answers).rows
+    assert [r["participant"] for r in first] == ["P01"]
+    script.write_text(ranking_script(rankings[1:], wait=5))  # resumed: P02 and P03
+    assert main(argv) == 0
+    rows = Answers.open(answers).rows
+    assert [r["participant"] for r in rows] == ["P01", "P02", "P03"] and rows[0] == first[0]
+    capsys.readouterr()
+    assert main(["proxy", "report", str(store), "--json", "--model", "default", *common[2:]]) == 0
+    out = json.loads(capsys.readouterr().out)
+    by = {r["proxy"]: r for r in out["rows"]}
+    expected = [
+        ranking_tau(r, mask_assignment(SEED, m.pid), m.truth)
+        for r, m in zip(rankings, materials, strict=True)
+    ]
+    assert by["s"]["n"] == 3 and by["s"]["mean_tau"] == pytest.approx(np.mean(expected))
+    assert 1 <= by["mapping"]["n"] <= 3
+
+
+def test_video_face_panel_shows_the_detected_face(store, tmp_path):
+    """P03's stored video, not the drawing: the face panel is the detected face enlarged."""
+    import cv2
+    import pygame
+
+    from reaction.face.landmarks import DlibBackend
+
+    shot = tmp_path / "face.png"
+    script = tmp_path / "keys"
+    script.write_text(f"wait 8\nshot {shot}\nkey escape\n")
+    argv = ["proxy", "run", str(store), "--proxy", "v", "--participant", "P03", "--script"]
+    assert main([*argv, str(script), "--answers", str(tmp_path / "v.json")]) == 0
+    screen = pygame.surfarray.array3d(pygame.image.load(str(shot))).transpose(1, 0, 2)
+    panel = screen[40:500, 750:1210].astype(float)  # the 460 px square in the face box
+    frame = cv2.cvtColor(cv2.imread(str(_first_frame(store, tmp_path))), cv2.COLOR_BGR2RGB)
+    found = DlibBackend().detect(frame, 1.0)
+    assert found, "the detector finds the astronaut in the stored video"
+    (left, top, right, bottom), _ = found[0]
+    assert (left + right) / 2 > 320 + 60  # off the centre: the two crops differ
+
+    def similarity(x: int, y: int, side: int) -> float:
+        crop = cv2.resize(frame[y : y + side, x : x + side].astype(np.float32), (46, 46))
+        small = cv2.resize(panel.astype(np.float32), (46, 46))
+        return float(np.corrcoef(crop.ravel(), small.ravel())[0, 1])
+
+    side = round(max(right - left, bottom - top) * 1.6)
+    cx, cy = (left + right) // 2, (top + bottom) // 2
+    x, y = min(max(0, cx - side // 2), 640 - side), min(max(0, cy - side // 2), 360 - side)
+    centre = 240
+    assert similarity(x, y, side) > 0.9
+    assert similarity(x, y, side) > similarity((640 - centre) // 2, (360 - centre) // 2, centre)
+
+
+def _first_frame(store: Path, tmp_path: Path) -> Path:
+    """The stored video's first image, as a PNG (the clip's frames are all alike)."""
+    import cv2
+
+    from app.study.store import Store
+
+    with Store.open(store, create=False) as s:
+        pid = next(e for ses in s.sessions("P03") for e in s.episodes(ses["id"]))["id"]
+        path, _ = s.video(pid)
+    ok, img = cv2.VideoCapture(path).read()
+    assert ok
+    out = tmp_path / "frame.png"
+    cv2.imwrite(str(out), img)
+    return out

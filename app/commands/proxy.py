@@ -67,7 +67,8 @@ def register(commands: argparse._SubParsersAction) -> None:
         type=Path,
         default=None,
         metavar="MODEL",
-        help="add the mapping's row, scoring the same truncated episodes",
+        help="add the mapping's row, scoring the same truncated episodes"
+        " (a model file, or 'default' for the packaged mapping)",
     )
     rep.add_argument("--json", action="store_true", help="print the table as JSON")
     rep.add_argument("--plot", type=Path, default=None, metavar="PNG", help="draw the table")
@@ -139,8 +140,13 @@ def _report(args) -> int:
 
     path = args.answers or sidecar(args.source, "proxy.json")
     check_input(path, "answers file")
+    model_file = args.model
+    if args.model is not None:
+        from reaction.mapping import default_model_path, is_default_name
+
+        model_file = default_model_path() if is_default_name(args.model) else args.model
     if args.plot is not None:
-        check_output(args.plot, inputs=[args.source, path, args.model], force=args.force)
+        check_output(args.plot, inputs=[args.source, path, model_file], force=args.force)
     answers = Answers.open(path)
     source = Source(args.source)
     try:
@@ -159,9 +165,9 @@ def _report(args) -> int:
                 raise CommandError(path, f"{r['participant']}: answer for another episode")
             per.setdefault(r["proxy"], []).append(row_tau(r, m.truth))
         if args.model is not None:
-            from reaction.mapping import MappingModel
+            from reaction.mapping import load_model
 
-            model = MappingModel.load(args.model)
+            model = load_model(args.model)  # a file, or 'default': the packaged mapping
             taus = mapping_taus(model, list(materials.values()))
             left = [p for p, t in taus.items() if t is None]
             if left:

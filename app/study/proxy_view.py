@@ -3,8 +3,9 @@ left, the participant's face on the right, the ranking and the key legend below.
 
 The replay is semantically anonymised (thesis Fig. 4.3): each object type is a square in its
 mask's colour with the mask's letter, the taxi a dark green circle, the road tinted with the
-colour of the last pickup's mask. The face is the participant's video, centred and enlarged,
-when the store holds one (with consent); otherwise a drawing of the tracked head pose and
+colour of the last pickup's mask. The face is the participant's video, the face dlib's
+detector finds in it enlarged (the picture's centre where it finds none), when the store holds
+one (with consent); otherwise a drawing of the tracked head pose and
 action units of the frame the camera took at that moment (camera time = game time + clock
 offset). Headless, the keys come from a script (``app.study.proxy.parse_script``) and the
 replay's clock advances only on ``wait``.
@@ -53,6 +54,10 @@ KEYS = {
     pygame.K_RIGHT: "right",
     pygame.K_ESCAPE: "escape",
 }
+DETECT_EVERY = 10
+"""Video frames between two face detections (a detection costs ~15-25 ms, docs/face.md)."""
+FACE_MARGIN = 1.6
+"""The shown square's side, in detected face boxes (the box is about brows to chin)."""
 MASK_OF_KEY = {"1": "A", "2": "B", "3": "C", "a": "A", "b": "B", "c": "C"}
 _AU = {name: i for i, name in enumerate(AU_R_COLUMNS)}
 
@@ -73,6 +78,8 @@ class ProxyWindow:
         self.font = pygame.font.Font(None, 26)
         self.big = pygame.font.Font(None, 40)
         self._video: Any = None
+        self._detector: Any = None  # a DlibBackend once needed; False where dlib is missing
+        self._face_at: tuple[int, Any] | None = None  # (video frame index, detected box or None)
 
     def close(self) -> None:
         if self._video is not None:
@@ -191,7 +198,10 @@ class ProxyWindow:
             return False
         path, stamps = m.video
         if self._video is None or getattr(self, "_video_path", None) != path:
+            if self._video is not None:
+                self._video.release()
             self._video, self._video_path = cv2.VideoCapture(path), path
+            self._face_at = None
         i = int(np.searchsorted(stamps, t + m.clock_offset, side="right")) - 1
         if i < 0 or not self._video.isOpened():
             return False
@@ -199,14 +209,40 @@ class ProxyWindow:
         ok, img = self._video.read()
         if not ok:
             return False
-        h, w = img.shape[:2]
-        side = min(h, w) * 2 // 3  # the centre of the picture, where the face sits, enlarged
-        y, x = (h - side) // 2, (w - side) // 2
+        x, y, side = self._crop_box(img, i)
         crop = cv2.cvtColor(img[y : y + side, x : x + side], cv2.COLOR_BGR2RGB)
         surf = pygame.image.frombuffer(crop.tobytes(), (side, side), "RGB")
         scaled = pygame.transform.smoothscale(surf, (box.h, box.h))
         self.screen.blit(scaled, scaled.get_rect(center=box.center))
         return True
+
+    def _crop_box(self, img: np.ndarray, index: int) -> tuple[int, int, int]:
+        """``(x, y, side)``: the square shown enlarged - the face dlib's HOG detector finds
+        (re-detected every ``DETECT_EVERY`` video frames, its box held in between), with a
+        margin; the centre of the picture where it finds none (or dlib is missing)."""
+        h, w = img.shape[:2]
+        if self._detector is None:
+            try:
+                from reaction.face.landmarks import DlibBackend
+
+                self._detector = DlibBackend()
+            except (ImportError, ValueError, RuntimeError, OSError):
+                self._detector = False
+        if self._detector and (
+            self._face_at is None or abs(index - self._face_at[0]) >= DETECT_EVERY
+        ):
+            found = self._detector.detect(img) or self._detector.detect(img, 1.0)
+            self._face_at = (index, found[0][0] if found else None)
+        box = self._face_at[1] if self._face_at else None
+        if box is None:
+            side = min(h, w) * 2 // 3  # no face found: the centre, where the face usually sits
+            return (w - side) // 2, (h - side) // 2, side
+        left, top, right, bottom = box
+        side = min(h, w, max(8, round(max(right - left, bottom - top) * FACE_MARGIN)))
+        cx, cy = (left + right) // 2, (top + bottom) // 2
+        x = min(max(0, cx - side // 2), w - side)
+        y = min(max(0, cy - side // 2), h - side)
+        return x, y, side
 
     def _ranking(self, ranking: list[str], box: pygame.Rect) -> None:
         self.screen.blit(self.font.render("Your ranking, best to worst:", True, TEXT), box.topleft)
