@@ -205,7 +205,7 @@ def test_report_writes_both_figures_and_json(sim, tmp_path, cli):
     assert data["episodes"] == 4 and 0 < data["proportion"]["smile"] < 1
     assert sum(data["events_around_onsets"]["counts"]) > 0
     for tag in ("proportions", "onsets"):
-        assert (tmp_path / f"fig-{tag}.png").read_bytes()[:4] == b"\x89PNG"
+        assert (tmp_path / "fig" / f"{tag}.png").read_bytes()[:4] == b"\x89PNG"
 
 
 BAD_SCRIPTS = [
@@ -276,3 +276,156 @@ def test_parse_script_accepts_the_documented_forms():
         (None, None, ("page down", "u")),
         (None, None, ()),
     ]
+
+
+def _gradient_clip(path: Path, frames: int = 90, size: tuple[int, int] = (96, 72)) -> Path:
+    """A smooth clip (a gradient whose colour drifts, frame by frame), so a scaled frame can be
+    compared with the window's pixels; it stands in for the webcam."""
+    import cv2
+
+    w, h = size
+    x = np.broadcast_to(np.linspace(0, 1, w)[None, :, None], (h, w, 1))
+    y = np.broadcast_to(np.linspace(0, 1, h)[:, None, None], (h, w, 1))
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, size)
+    for k in range(frames):
+        bgr = np.concatenate([x * 200 + 20, y * 200 + 20, np.full((h, w, 1), 60 + k)], axis=2)
+        writer.write(bgr.astype(np.uint8))
+    writer.release()
+    return path
+
+
+@pytest.fixture(scope="module")
+def camera_store(tmp_path_factory):
+    """A store with one collection episode from a camera, its raw video kept (consent)."""
+    from app.cli import main
+
+    folder = tmp_path_factory.mktemp("annotate-video")
+    clip = _gradient_clip(folder / "webcam.mp4")
+    store = folder / "study" / "s.db"
+    argv = ["collect", "--participant", "P01", "--store", str(store), "--source",
+            f"camera:{clip}", "--time-scale", "2", "--episodes", "1", "--steps", "3",
+            "--practice-steps", "0", "--mixed-seed", "3", "--headless",
+            "--consent-video"]  # fmt: skip
+    assert main(argv) == 0
+    return store
+
+
+def _video_episode(store: Path) -> int:
+    from app.study.store import Store
+
+    with Store.open(store, create=False, readonly=True) as s:
+        ids = [e["id"] for x in s.sessions() for e in s.episodes(x["id"]) if s.video(e["id"])]
+    assert ids, "the camera session kept no video"
+    return ids[0]
+
+
+def _face_pixels(png: Path, rect) -> np.ndarray:
+    import pygame
+
+    image = pygame.surfarray.array3d(pygame.image.load(str(png)))  # (width, height, 3)
+    return image.transpose(1, 0, 2)[rect.top : rect.bottom, rect.left : rect.right].astype(float)
+
+
+def test_a_store_episode_shows_the_participants_video(camera_store, tmp_path, cli):
+    import cv2
+
+    from app.study.annotate_window import FACE_RECT, Video, fit_rect, video_box
+    from app.study.store import Store
+
+    eid = _video_episode(camera_store)
+    with Store.open(camera_store, create=False, readonly=True) as s:
+        path, stamps = s.video(eid)
+        frames = s.frames(eid)
+    assert Path(path).is_file() and len(frames) > 10
+    # a frame inside the recording (the frames may start before it)
+    at = int(np.searchsorted(frames.timestamp, stamps[len(stamps) // 2]))
+    assert 3 < at < len(frames)
+    script = tmp_path / "keys.txt"
+    script.write_text(f"f3 1\nf{at} 1\n")
+    out, shot = tmp_path / "ann", tmp_path / "shot.png"
+    code, _, err = cli("annotate", "open", camera_store, "--episode-id", eid, "--out", out,
+                       "--annotator", "amy", "--script", script, "--headless",
+                       "--screenshot", shot)  # fmt: skip
+    assert code == 0, err
+    # the face panel holds the video frame at that frame's camera time, decoded independently
+    k = Video(path, stamps).index(float(frames.timestamp[at]))
+    assert k is not None
+    cap = cv2.VideoCapture(path)
+    cap.set(cv2.CAP_PROP_POS_FRAMES, k)
+    ok, bgr = cap.read()
+    cap.release()
+    assert ok
+    rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    fit = fit_rect(video_box(FACE_RECT), rgb.shape[1], rgb.shape[0])
+    want = cv2.resize(rgb, fit.size, interpolation=cv2.INTER_LINEAR).astype(float)
+    got = _face_pixels(shot, fit)
+    assert np.abs(got - want).mean() < 6, np.abs(got - want).mean()
+    # the annotations: a valid annotations.csv on the episode's own frame times
+    _, ts, values = read_annotations(out / "annotations.csv")
+    np.testing.assert_allclose(ts, frames.timestamp, atol=1e-6)
+    assert runs(values[:, 0] > 0) == [(3, at)] and not values[:, 1:-1].any()
+    assert values[:, -1].all()  # neutral: no sentiment was marked
+    assert json.loads((out / "episode.json").read_text())["episode_id"] == eid
+    # without the video file the head pose is drawn instead (the panel is not that frame)
+    Path(path).unlink()
+    shot2 = tmp_path / "shot2.png"
+    code, _, err = cli("annotate", "open", camera_store, "--episode-id", eid, "--out", out,
+                       "--annotator", "amy", "--script", script, "--headless", "--fresh",
+                       "--screenshot", shot2, "--csv", tmp_path / "b.csv")  # fmt: skip
+    assert code == 0, err
+    assert np.abs(_face_pixels(shot2, fit) - want).mean() > 30
+
+
+def test_a_store_episode_folder_holds_one_episode(camera_store, tmp_path, cli):
+    eid = _video_episode(camera_store)
+    busy = tmp_path / "busy"
+    busy.mkdir()
+    (busy / "notes.txt").write_text("mine")
+    code, _, err = cli("annotate", "agreement", camera_store, "--episode-id", eid, "--out", busy,
+                       "--annotators", "a", "b")  # fmt: skip
+    assert code == 2 and "episode.json" in err
+    script = tmp_path / "keys.txt"
+    script.write_text("f1 1\n")
+    code, _, err = cli("annotate", "open", camera_store, "--episode-id", eid, "--out", busy,
+                       "--annotator", "a", "--script", script, "--headless")  # fmt: skip
+    assert code == 2 and "not empty" in err
+    assert sorted(p.name for p in busy.iterdir()) == ["notes.txt"]
+    out = tmp_path / "ann"
+    (out / "x").mkdir(parents=True)
+    (out / "x").rmdir()
+    code, _, err = cli("annotate", "open", camera_store, "--episode-id", eid, "--out", out,
+                       "--annotator", "a", "--script", script, "--headless")  # fmt: skip
+    assert code == 0, err
+    marker = json.loads((out / "episode.json").read_text())
+    marker["episode_id"] += 1
+    (out / "episode.json").write_text(json.dumps(marker))
+    code, _, err = cli("annotate", "open", camera_store, "--episode-id", eid, "--out", out,
+                       "--annotator", "b", "--script", script, "--headless", "--csv",
+                       tmp_path / "b.csv")  # fmt: skip
+    assert code == 2 and f"episode {eid + 1}" in err
+
+
+def test_export_takes_a_store_episodes_annotations(camera_store, tmp_path, cli):
+    eid = _video_episode(camera_store)
+    script = tmp_path / "keys.txt"
+    script.write_text("f2 2\nf6 2\n")
+    ann = tmp_path / "ann"
+    code, _, err = cli("annotate", "open", camera_store, "--episode-id", eid, "--out", ann,
+                       "--annotator", "amy", "--script", script, "--headless")  # fmt: skip
+    assert code == 0, err
+    ds = tmp_path / "ds"
+    code, _, err = cli("export", camera_store, ds, "--annotations", ann)
+    assert code == 0, err
+    exported = ds / "P01" / "episode_1" / "annotations.csv"
+    assert (
+        read_annotations(exported)[2].tolist()
+        == read_annotations(ann / "annotations.csv")[2].tolist()
+    )
+    # the checker reads it as the episode's annotations (its other problems - one episode, a
+    # face never tracked in this noise clip - are the tiny session's)
+    assert "1 episodes annotated" in cli("dataset", "check", ds)[1]
+    # a folder without episode.json is refused, naming it, and nothing is written
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    code, _, err = cli("export", camera_store, tmp_path / "ds2", "--annotations", bare)
+    assert code == 2 and str(bare) in err and not (tmp_path / "ds2").exists()

@@ -256,6 +256,19 @@ KEYS_DIRS: dict[str, Make] = {
     "truncated CA key": _keys_dir({"ca.key": b"-----BEGIN PRIVATE KEY-----\nMIGH", "ca.pem": b""}),
 }
 
+SCRIPT_FILES: dict[str, Make] = {
+    "missing": _missing("keys.txt"),
+    "folder": _folder("keys.txt"),
+    "not utf-8": _write("keys.txt", NOT_UTF8),
+    "binary garbage": _write("keys.txt", GARBAGE),
+    "an unknown position": _write("keys.txt", b"soon 1\n"),
+    "an unknown key": _write("keys.txt", b"f0 nosuchkey\n"),
+    "a FIFO": _fifo("keys.txt"),
+}
+
+ANNOTATE = ["annotate", "open", "--annotator", "A"]
+ANNOTATE_STORE = ["--episode-id", "1", "--out", "{out}"]
+
 # (command line with "{}" where the hostile file goes, the table of hostile files)
 # Later slots on a line get valid inputs, so the hostile one is what the command meets.
 CASES: list[tuple[str, list[str], dict[str, Make]]] = [
@@ -346,6 +359,24 @@ CASES: list[tuple[str, list[str], dict[str, Make]]] = [
         CSV_FILES,
     ),
     ("keys issue DIR", ["keys", "issue", "{}", "game"], KEYS_DIRS),
+    ("annotate open EPISODE", [*ANNOTATE, "{}"], DATASETS),
+    ("annotate open STORE", [*ANNOTATE, "{}", *ANNOTATE_STORE], STORE_FILES),
+    (
+        "annotate open --script",
+        [*ANNOTATE, "{dataset}", "--script", "{}", "--headless", "--csv", "{out}/a.csv"],
+        SCRIPT_FILES,
+    ),
+    (
+        "annotate agreement STORE",
+        ["annotate", "agreement", "{}", "--annotators", "A", "B", *ANNOTATE_STORE],
+        STORE_FILES,
+    ),
+    (
+        "annotate agreement EPISODE",
+        ["annotate", "agreement", "{}", "--annotators", "A", "B"],
+        DATASETS,
+    ),
+    ("annotate report DATASET", ["annotate", "report", "{}"], DATASETS),
 ]
 
 PARAMS = [
@@ -390,7 +421,7 @@ def test_the_table_covers_every_sub_command_that_reads_a_file():
     from app.cli import build_parser
 
     parser = build_parser()
-    grouped = ("model", "robotaxi", "dataset", "node", "face", "keys")
+    grouped = ("model", "robotaxi", "dataset", "node", "face", "keys", "annotate")
     reading = {" ".join(c[1][:2]) if c[1][0] in grouped else c[1][0] for c in CASES}
     names = set()
     for action in parser._subparsers._group_actions:  # argparse keeps sub-commands here

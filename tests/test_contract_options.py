@@ -30,6 +30,8 @@ REACTION = ["node", "reaction", "--session", "s"]
 AGENT = ["node", "agent", "--session", "s"]
 RECORDER = ["node", "recorder", "--session", "s", "--out", "{out}"]
 KEYS_ISSUE = ["keys", "issue", "{out}", "agent"]
+ANNOTATE_OPEN = ["annotate", "open", "{tmp}/s.db", "--annotator", "A", "--out", "{out}"]
+ANNOTATE_AGREE = ["annotate", "agreement", "{tmp}/s.db", "--annotators", "A", "B", "--out", "{out}"]
 
 # name -> (the command, the bad option and its value). Every option that takes a number or a
 # session id has a row (the last test checks it), so a new option cannot skip its range.
@@ -150,6 +152,9 @@ CASES: dict[str, tuple[list[str], list[str]]] = {
     "keys issue --days 1e4": (KEYS_ISSUE, ["--days", "10000"]),
     "proxy run --seed -1": (["proxy", "run", "{out}", "--proxy", "x"], ["--seed", "-1"]),
     "proxy run --steps 0": (["proxy", "run", "{out}", "--proxy", "x"], ["--steps", "0"]),
+    "annotate open --episode-id 0": (ANNOTATE_OPEN, ["--episode-id", "0"]),
+    "annotate open --episode-id -1": (ANNOTATE_OPEN, ["--episode-id", "-1"]),
+    "annotate agreement --episode-id 0": (ANNOTATE_AGREE, ["--episode-id", "0"]),
 }  # fmt: skip
 
 
@@ -214,7 +219,7 @@ def test_the_table_covers_every_ranged_option_of_every_sub_command():
     covered = set()
     for argv, bad in CASES.values():
         command = " ".join(w for w in argv[:2] if not w.startswith(("-", "{")))
-        if argv[0] not in ("robotaxi", "model", "face", "node", "keys", "proxy"):
+        if argv[0] not in ("robotaxi", "model", "face", "node", "keys", "proxy", "annotate"):
             command = argv[0]
         covered.update(f"{command} {o}" for o in bad if o.startswith("--"))
     found = _ranged_options()

@@ -39,6 +39,8 @@ COLLECT = [
     "2",
 ]
 
+ANNOTATE = ["annotate", "open", "--annotator", "A", "--headless", "--script", "{script}"]
+
 # name -> (argv with {out} for the output, kind of output: "file" or "dir"). A missed check
 # starts the real work, which writes: the snapshot comparison then fails the test.
 COMMANDS: dict[str, tuple[list[str], str]] = {
@@ -73,6 +75,11 @@ COMMANDS: dict[str, tuple[list[str], str]] = {
     "collect --store": ([*COLLECT, "--store", "{out}"], "file"),
     "collect --screenshots": ([*COLLECT, "--store", "{scratch}/c.db", "--screenshots", "{out}"],
                               "dir"),
+    "annotate open --out": ([*ANNOTATE, "{store}", "--episode-id", "1", "--out", "{out}"], "dir"),
+    "annotate open --csv": ([*ANNOTATE, "{episode}", "--csv", "{out}"], "file"),
+    "annotate open --screenshot": (
+        [*ANNOTATE, "{episode}", "--csv", "{scratch}/a.csv", "--screenshot", "{out}"], "file"),
+    "annotate report --out": (["annotate", "report", "{dataset}", "--out", "{out}"], "dir"),
 }  # fmt: skip
 
 # which input an output may be pointed at, per command
@@ -87,6 +94,8 @@ INPUTS: dict[str, list[str]] = {
     "evaluate-priors --out": ["dataset"],
     "replay --out": ["dataset"],
     "export OUT": ["store"],
+    "annotate open --csv": ["episode/frames.csv", "episode/timeline.json"],
+    "annotate report --out": ["dataset"],
 }
 
 
@@ -119,6 +128,7 @@ def inputs(tmp_path, tiny_dataset, shared, originals):
     shutil.copy(shared("anchor_models", "best_model.pkl"), d / "original.pkl")
     shutil.copy(originals / "face.mp4", d / "face.mp4")
     shutil.copy(originals / "station.db", d / "station.db")
+    (d / "keys.txt").write_text("f0 1\n")
     (tmp_path / "scratch").mkdir()
     return {
         "csv": str(d / "in.csv"),
@@ -128,6 +138,8 @@ def inputs(tmp_path, tiny_dataset, shared, originals):
         "video": str(d / "face.mp4"),
         "store": str(d / "station.db"),
         "scratch": str(tmp_path / "scratch"),
+        "episode": str(d / "dataset" / "P01" / "episode_1"),
+        "script": str(d / "keys.txt"),
     }
 
 
@@ -236,4 +248,8 @@ WRITES = {
     "online": ("out", "store"),
     "collect": ("store", "screenshots"),
     "export": ("paths",),
+    "annotate open": ("out", "csv", "screenshot"),
+    # agreement reads the folder 'annotate open --out' wrote (it must hold that episode's
+    # episode.json); it writes nothing
+    "annotate agreement": (),
 }

@@ -35,8 +35,8 @@ def register(commands: argparse._SubParsersAction) -> None:
     a.set_defaults(run=_agreement)
     r = sub.add_parser("report", help="gesture proportions and reward events around onsets")
     r.add_argument("dataset", type=Path, metavar="DATASET")
-    r.add_argument("--out", type=Path, default=None, metavar="PREFIX",
-                   help="write PREFIX-proportions.png and PREFIX-onsets.png")  # fmt: skip
+    r.add_argument("--out", type=Path, default=None, metavar="DIR",
+                   help="write DIR/proportions.png and DIR/onsets.png")  # fmt: skip
     r.add_argument("--force", action="store_true")
     r.add_argument("--json", action="store_true")
     r.set_defaults(run=_report)
@@ -52,7 +52,7 @@ def _episode_args(p: argparse.ArgumentParser, annotator: bool = True) -> None:
         p.add_argument("--annotator", required=True, metavar="NAME")
 
 
-def _episode(args):
+def _episode(args, create: bool = True):
     from app.study.annotate import open_dataset_episode, open_store_episode
 
     if args.episode_id is None:
@@ -61,7 +61,7 @@ def _episode(args):
         raise CommandError("--out", "a store episode needs --out DIR for its annotation files")
     if not args.source.is_file():
         raise CommandError(args.source, "no such store")
-    return open_store_episode(args.source, args.episode_id, args.out)
+    return open_store_episode(args.source, args.episode_id, args.out, create=create)
 
 
 def _open(args) -> int:
@@ -74,8 +74,26 @@ def _open(args) -> int:
         raise CommandError("--headless", "needs --script FILE (the keys to press)")
     script = None
     if args.script is not None:
-        text = args.script.read_text(encoding="utf-8")
+        from app.outputs import open_input
+
+        with open_input(args.script, "key script") as f:
+            data = f.read(1_000_000 + 1)
+        if len(data) > 1_000_000:
+            raise CommandError(args.script, "a key script is at most 1 MB")
+        try:
+            text = data.decode("utf-8")
+        except UnicodeDecodeError:
+            raise CommandError(args.script, "a key script is UTF-8 text") from None
         script = (parse_script(text, args.script), text, str(args.script))
+    if args.screenshot is not None:
+        check_output(args.screenshot, force=args.force, what="screenshot")
+    if args.csv is not None:
+        # its inputs: the store, or the dataset episode's files (its annotations.csv is the
+        # default output, so only --force replaces it)
+        inputs = [args.source]
+        if args.episode_id is None:
+            inputs = [args.source / n for n in ("frames.csv", "timeline.json", "dataset.json")]
+        check_output(args.csv, inputs=inputs, force=args.force, what="annotations.csv")
     episode = _episode(args)
     csv = check_output(args.csv or episode.csv_path, force=args.force, what="annotations.csv")
     session = Session(episode, annotator, fresh=args.fresh)
@@ -100,7 +118,7 @@ def _agreement(args) -> int:
     from app.study.annotation import check_annotator
 
     a, b = (check_annotator(n) for n in args.annotators)
-    kappa = episode_agreement(_episode(args), a, b)
+    kappa = episode_agreement(_episode(args, create=False), a, b)
     if args.json:
         print(json.dumps({"annotators": [a, b], "kappa": kappa}, indent=1))
     else:
@@ -110,14 +128,14 @@ def _agreement(args) -> int:
 
 
 def _report(args) -> int:
-    from app.outputs import check_output
+    from app.outputs import check_output_dir
     from app.study.annotate import dataset_report, report_figures
 
     outs = None
     if args.out is not None:
-        outs = [Path(f"{args.out}-{tag}.png") for tag in ("proportions", "onsets")]
-        for path in outs:
-            check_output(path, inputs=[args.dataset], force=args.force)
+        names = ["proportions.png", "onsets.png"]
+        check_output_dir(args.out, names, inputs=[args.dataset], force=args.force)
+        outs = [args.out / n for n in names]
     data = dataset_report(args.dataset)
     if outs is not None:
         report_figures(data, *outs)

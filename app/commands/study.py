@@ -42,6 +42,10 @@ def register(commands: argparse._SubParsersAction) -> None:
     )  # fmt: skip
     exp.add_argument("paths", nargs="+", type=Path, metavar="STORE... OUT", help="stores, then OUT")
     exp.add_argument("--force", action="store_true", help="write into a non-empty OUT")
+    exp.add_argument("--annotations", nargs="+", type=Path, default=[], metavar="DIR",
+                     help="annotation folders of store episodes ('annotate open STORE"
+                          " --episode-id N --out DIR'): each one's annotations.csv is"
+                          " exported with its episode")  # fmt: skip
     exp.set_defaults(run=_export)
 
 
@@ -86,7 +90,7 @@ def _export(args: argparse.Namespace) -> int:
         if not s.exists():
             raise CommandError(s, "no such store")
     videos = [s.with_name(s.name + ".videos") for s in stores]
-    check_output_dir(out, inputs=[*stores, *videos], force=args.force)
+    check_output_dir(out, inputs=[*stores, *videos, *args.annotations], force=args.force)
     out_abs = out.resolve()
     for s in stores:
         if s.resolve().is_relative_to(out_abs):
@@ -98,7 +102,9 @@ def _export(args: argparse.Namespace) -> int:
         bar.update(done - bar.n)
 
     try:
-        report = export_dataset(stores, out, force=args.force, progress=progress)
+        report = export_dataset(
+            stores, out, force=args.force, progress=progress, annotations=args.annotations
+        )
     finally:
         bar.close()
     people = ", ".join(f"{p} ({n})" for p, n in report.participants.items())

@@ -10,6 +10,7 @@ never shown.
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -21,10 +22,13 @@ import numpy as np
 from app.errors import CommandError
 from app.study.annotation import (
     KEYS,
+    MARKER,
+    MARKER_FORMAT,
     Annotation,
     ScriptLine,
     agreement,
     load_work,
+    read_marker,
     report_data,
     save_work,
     script_digest,
@@ -41,7 +45,8 @@ class Episode:
     frames: FrameStream
     events: list[tuple[float, float]]  # (camera time, reward) of the reward events
     folder: Path  # where work files and annotations.csv go
-    video: str | None = None
+    video: str | None = None  # the participant's raw video (store sessions with consent)
+    video_timestamps: np.ndarray | None = None  # camera time of each video frame
 
     def work_path(self, annotator: str) -> Path:
         return self.folder / f"annotations.{annotator}.work.json"
@@ -70,11 +75,20 @@ def open_dataset_episode(folder: Path) -> Episode:
     raise CommandError(folder, f"not an episode listed by the dataset {root}")
 
 
-def open_store_episode(store_path: Path, episode_id: int, out: Path) -> Episode:
-    """Episode ``episode_id`` of a study store; its annotation files go to ``out``."""
+def open_store_episode(
+    store_path: Path, episode_id: int, out: Path, *, create: bool = True
+) -> Episode:
+    """Episode ``episode_id`` of a study store; its annotation files go to the folder ``out``.
+
+    ``out`` is new, empty, or the folder an earlier run made for this same episode (its
+    ``episode.json`` says which): a resume reopens it, and a folder of other files or of
+    another episode is refused, so two episodes never share work files. With ``create=False``
+    (agreement) the folder must already hold this episode's annotations."""
     from app.study.export import episode_timeline_from_store
     from app.study.store import Store
 
+    out = Path(out)
+    _check_folder(out)
     with Store.open(store_path, create=False, readonly=True) as store:
         row = store.episode(episode_id)
         frames = store.frames(episode_id)
@@ -83,14 +97,60 @@ def open_store_episode(store_path: Path, episode_id: int, out: Path) -> Episode:
         except ValueError as e:
             raise CommandError(store_path, f"episode {episode_id}: {e}") from None
         video = store.video(episode_id)
+        pid = store.session(row["session_id"])["pid"]
     if len(frames) == 0:
         raise CommandError(store_path, f"episode {episode_id} has no frames")
-    out.mkdir(parents=True, exist_ok=True)
+    marker = {"format": MARKER_FORMAT, "store": store_path.name, "episode_id": episode_id,
+              "pid": pid, "episode": row["name"]}  # fmt: skip
+    _claim_folder(out, marker, create)
     events = [(s.t + timeline.clock_offset, s.reward) for s in timeline.steps if s.reward]
+    path = stamps = None
+    if video is not None:
+        path, stamps = _video_file(store_path, pid, video[0]), video[1]
     return Episode(
         f"{store_path.name} episode {episode_id}", frames, events, out,
-        video=video[0] if video else None,
+        video=path, video_timestamps=stamps,
     )  # fmt: skip
+
+
+def _video_file(store_path: Path, pid: str, stored: str) -> str:
+    """The stored video path, or where a copied store keeps it (``<store>.videos/<pid>/``)."""
+    p = Path(stored)
+    if p.is_file():
+        return str(p)
+    beside = store_path.with_name(store_path.name + ".videos") / pid / p.name
+    return str(beside) if beside.is_file() else str(p)
+
+
+def _check_folder(out: Path) -> None:
+    from app.outputs import _check_parent
+
+    if out.is_symlink():
+        raise CommandError(out, "the annotation folder is a symbolic link; refusing it")
+    if out.exists() and not out.is_dir():
+        raise CommandError(out, "the annotation folder is not a folder")
+    if not out.exists():
+        _check_parent(out / "x")
+
+
+def _claim_folder(out: Path, marker: dict[str, Any], create: bool) -> None:
+    from app.outputs import write_text
+
+    have = read_marker(out) if out.is_dir() else None
+    if have is not None:
+        if (have["episode_id"], have["pid"]) != (marker["episode_id"], marker["pid"]):
+            raise CommandError(
+                out, f"this folder holds the annotations of episode {have['episode_id']}"
+                f" ({have['pid']}), not of episode {marker['episode_id']}; use another --out",
+            )  # fmt: skip
+        return
+    if not create:
+        raise CommandError(out, f"no annotations of a store episode here (no {MARKER})")
+    if out.is_dir() and any(out.iterdir()):
+        raise CommandError(out, f"the folder is not empty and not an annotation folder (no"
+                                f" {MARKER}); choose a new or empty one")  # fmt: skip
+    out.mkdir(parents=True, exist_ok=True)
+    write_text(out / MARKER, json.dumps(marker, indent=1) + "\n")
 
 
 class Session:

@@ -52,11 +52,119 @@ def open_display(headless: bool) -> pygame.Surface:
     return pygame.display.set_mode(SIZE)
 
 
+class Video:
+    """The participant's raw video, decoded with OpenCV: the frame nearest a camera time, as a
+    pygame surface scaled to fit a box. Sequential frames are read on; a jump seeks. None
+    (the caller draws the head pose instead) when the file cannot be decoded or the time lies
+    outside the recording."""
+
+    MAX_GAP = 0.5  # s: a frame farther than this from the wanted time is not shown
+
+    def __init__(self, path: str, timestamps: np.ndarray) -> None:
+        import cv2
+
+        self.path, self.stamps = path, np.asarray(timestamps, dtype=float)
+        self._cap = cv2.VideoCapture(path) if os.path.isfile(path) else None
+        if self._cap is not None and not self._cap.isOpened():
+            self._cap = None
+        self._index = -1  # the frame the decoder returned last
+        self._rgb: np.ndarray | None = None
+        self._scaled: tuple[tuple[int, int, int], pygame.Surface] | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self._cap is not None and len(self.stamps) > 0
+
+    def index(self, t: float) -> int | None:
+        """The video frame nearest camera time ``t``, or None."""
+        if not self.ok:
+            return None
+        k = int(np.searchsorted(self.stamps, t))
+        near = [j for j in (k - 1, k) if 0 <= j < len(self.stamps)]
+        k = min(near, key=lambda j: abs(self.stamps[j] - t))
+        return k if abs(self.stamps[k] - t) <= self.MAX_GAP else None
+
+    def rgb(self, k: int) -> np.ndarray | None:
+        """Frame ``k`` as an RGB array (height, width, 3), or None if it cannot be read."""
+        import cv2
+
+        if self._cap is None:
+            return None
+        if k != self._index:
+            if k != self._index + 1:
+                self._cap.set(cv2.CAP_PROP_POS_FRAMES, k)
+            ok, bgr = self._cap.read()
+            if not ok or bgr is None:
+                self._index, self._rgb = -1, None
+                return None
+            self._index, self._rgb = k, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        return self._rgb
+
+    def surface(self, t: float, box: pygame.Rect) -> tuple[pygame.Surface, pygame.Rect] | None:
+        """The frame at camera time ``t`` scaled into ``box`` (aspect kept, centred)."""
+        k = self.index(t)
+        rgb = None if k is None else self.rgb(k)
+        if rgb is None:
+            return None
+        h, w = rgb.shape[:2]
+        fit = fit_rect(box, w, h)
+        key = (k, fit.w, fit.h)
+        if self._scaled is None or self._scaled[0] != key:
+            raw = pygame.image.frombuffer(np.ascontiguousarray(rgb).tobytes(), (w, h), "RGB")
+            self._scaled = (key, pygame.transform.smoothscale(raw, fit.size))
+        return self._scaled[1], fit
+
+    def close(self) -> None:
+        if self._cap is not None:
+            self._cap.release()
+            self._cap = None
+
+
+def fit_rect(box: pygame.Rect, w: int, h: int) -> pygame.Rect:
+    """The largest ``w`` x ``h``-shaped rectangle centred in ``box``."""
+    scale = min(box.w / w, box.h / h)
+    fit = pygame.Rect(0, 0, max(1, int(w * scale)), max(1, int(h * scale)))
+    fit.center = box.center
+    return fit
+
+
+def video_box(rect: pygame.Rect) -> pygame.Rect:
+    """Where the video goes in the face panel (left of the AU bars)."""
+    return pygame.Rect(rect.x + 12, rect.y + 34, 2 * rect.w // 3 - 44, rect.h - 68)
+
+
+FACE_RECT = pygame.Rect(16, 64, 760, 530)
+_VIDEOS: dict[int, Video] = {}  # per session
+
+
+def _video(session: Session) -> Video | None:
+    ep = session.episode
+    if ep.video is None or ep.video_timestamps is None:
+        return None
+    if id(session) not in _VIDEOS:
+        _VIDEOS.clear()
+        _VIDEOS[id(session)] = Video(ep.video, ep.video_timestamps)
+    return _VIDEOS[id(session)]
+
+
+def _close_videos() -> None:
+    for video in _VIDEOS.values():
+        video.close()
+    _VIDEOS.clear()
+
+
 def _face(surface: pygame.Surface, session: Session, rect: pygame.Rect) -> None:
     frames, i = session.episode.frames, session.ann.frame
     pygame.draw.rect(surface, PANEL, rect, border_radius=8)
-    _text(surface, "face (tracked head pose and AUs; the game is not shown)",
+    video = _video(session)
+    shown = None if video is None else video.surface(float(frames.timestamp[i]), video_box(rect))
+    what = "video" if shown is not None else "tracked head pose"
+    _text(surface, f"face ({what} and AUs; the game is not shown)",
           (rect.x + 12, rect.y + 8), 20, DIM)  # fmt: skip
+    if shown is not None:
+        surface.blit(*shown)
+        _au_bars(surface, frames, i, rect)
+        return
     if not bool(frames.success[i]) or not np.isfinite(frames.pose[i]).all():
         _text(surface, "face not tracked in this frame", (rect.x + 40, rect.centery), 30, DIM)
         return
@@ -87,7 +195,14 @@ def _face(surface: pygame.Surface, session: Session, rect: pygame.Rect) -> None:
         [rot(-r * 0.3, r * 0.45 - smile), rot(0, r * 0.5), rot(r * 0.3, r * 0.45 - smile)],
         5,
     )
-    # the AU bars
+    _au_bars(surface, frames, i, rect)
+    surface.set_clip(None)
+    _text(surface, f"pitch {pitch:+.2f}  yaw {yaw:+.2f}  roll {roll:+.2f}",
+          (rect.x + 12, rect.bottom - 26), 20, DIM)  # fmt: skip
+
+
+def _au_bars(surface: pygame.Surface, frames, i: int, rect: pygame.Rect) -> None:
+    au = dict(zip(AU_R_COLUMNS, np.nan_to_num(frames.au_r[i]), strict=True))
     bx, by = rect.x + 2 * rect.w // 3 - 20, rect.y + 36
     bar_h = (rect.h - 50) / len(AU_R_COLUMNS)
     for k, name in enumerate(AU_R_COLUMNS):
@@ -96,9 +211,6 @@ def _face(surface: pygame.Surface, session: Session, rect: pygame.Rect) -> None:
         _text(surface, name[:4], (bx, y), 18, DIM)
         pygame.draw.rect(surface, (70, 75, 90), (bx + 44, y + 2, 150, int(bar_h) - 4))
         pygame.draw.rect(surface, CURSOR, (bx + 44, y + 2, int(30 * v), int(bar_h) - 4))
-    surface.set_clip(None)
-    _text(surface, f"pitch {pitch:+.2f}  yaw {yaw:+.2f}  roll {roll:+.2f}",
-          (rect.x + 12, rect.bottom - 26), 20, DIM)  # fmt: skip
 
 
 def _tracks(surface: pygame.Surface, session: Session, rect: pygame.Rect) -> None:
@@ -158,7 +270,7 @@ def draw(surface: pygame.Surface, session: Session) -> None:
     _text(surface,
           f"frame {ann.frame + 1}/{ann.n}   {t:7.2f} s   speed {ann.speed:g}x   "
           + ("playing" if ann.playing else "paused"), (16, 36), 24, ON)  # fmt: skip
-    _face(surface, session, pygame.Rect(16, 64, 760, 530))
+    _face(surface, session, FACE_RECT)
     _tracks(surface, session, pygame.Rect(792, 64, 472, 280))
     _legend(surface, pygame.Rect(792, 352, 472, 242))
     _timeline(surface, session, pygame.Rect(16, 604, 1248, 108))
@@ -201,6 +313,7 @@ def run_window(session: Session, script: tuple[list[ScriptLine], str, str] | Non
             _show(surface, session)
             clock.tick(60)
     finally:
+        _close_videos()
         pygame.display.quit()
 
 
@@ -228,4 +341,5 @@ def run_headless(
             pygame.image.save(surface, buffer, "png")
             write_bytes(screenshot, buffer.getvalue())
     finally:
+        _close_videos()
         pygame.display.quit()

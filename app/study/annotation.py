@@ -408,3 +408,22 @@ def report_data(
             "window_seconds": window,
         },
     }
+
+
+MARKER = "episode.json"  # in a store episode's annotation folder: which episode it holds
+MARKER_FORMAT = "empathic-annotations/1"
+
+
+def read_marker(folder: Path) -> dict[str, Any] | None:
+    """A store episode annotation folder's ``episode.json``, or None when it has none."""
+    from reaction.jsonfile import read_json
+
+    path = Path(folder) / MARKER
+    if not path.exists():
+        return None
+    doc = read_json(path)
+    if not isinstance(doc, dict) or doc.get("format") != MARKER_FORMAT:
+        raise CommandError(path, f"not an annotation folder's {MARKER} ({MARKER_FORMAT})")
+    if not isinstance(doc.get("episode_id"), int) or not isinstance(doc.get("pid"), str):
+        raise CommandError(path, "episode_id (a number) and pid (text) are needed")
+    return doc

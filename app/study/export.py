@@ -168,13 +168,16 @@ def export_dataset(
     *,
     force: bool = False,
     progress: Callable[[int, int], None] | None = None,
+    annotations: Sequence[str | os.PathLike[str]] = (),
 ) -> ExportReport:
     """Write the stage-1 dataset of the stores at ``paths`` to ``out`` (checked by the caller).
 
     Participants are taken in store order; an id in several stores is one person only when
     its consent and metadata are identical (else CommandError), and then their episodes are
-    joined in recording order."""
+    joined in recording order. ``annotations`` are folders written by ``empathic annotate
+    open STORE --episode-id N --out DIR``: each one's annotations.csv goes with its episode."""
     report = ExportReport()
+    marked = _annotation_folders(annotations)
     with open_stores(paths) as stores, _staged(Path(out)) as stage:
         people = _gather(stores, report)
         for pid, entry in list(people.items()):
@@ -211,13 +214,54 @@ def export_dataset(
             )
             for j, ep in enumerate(entry["episodes"]):
                 frames = ep.store.frames(ep.row["id"])
-                writer.add_episode(pid, f"episode_{j + 1}", frames, ep.timeline)
+                found = marked.pop((ep.store.path.name, ep.row["id"]), None)
+                ann = None if found is None else _episode_annotations(found, pid, frames)
+                writer.add_episode(pid, f"episode_{j + 1}", frames, ep.timeline, ann)
                 done += 1
                 if progress is not None:
                     progress(done, total)
             report.participants[pid] = len(entry["episodes"])
+        for folder, *_ in marked.values():
+            report.left_out.append(f"{folder}: annotations of an episode not exported")
         writer.close()
     return report
+
+
+def _annotation_folders(folders: Sequence[str | os.PathLike[str]]) -> dict[tuple, tuple]:
+    """(store name, episode id) -> (folder, pid, names, timestamps, values), read up front."""
+    from app.study.annotation import MARKER, read_marker
+    from reaction.dataset import DatasetError, read_annotations
+
+    out: dict[tuple, tuple] = {}
+    for f in map(Path, folders):
+        if not f.is_dir():
+            raise CommandError(f, "not an annotation folder (annotate open --out DIR)")
+        marker = read_marker(f)
+        if marker is None:
+            raise CommandError(f, f"not an annotation folder: no {MARKER}")
+        csv = f / "annotations.csv"
+        if not csv.exists():
+            raise CommandError(f, "no annotations.csv yet (finish 'annotate open' first)")
+        try:
+            names, stamps, values = read_annotations(csv)
+        except DatasetError as e:
+            raise CommandError(csv, str(e).removeprefix(f"{csv}: ")) from None
+        key = (str(marker.get("store")), marker["episode_id"])
+        if key in out:
+            raise CommandError(f, f"the same episode as {out[key][0]}: give one of them")
+        out[key] = (f, marker["pid"], names, stamps, values)
+    return out
+
+
+def _episode_annotations(found: tuple, pid: str, frames) -> tuple[list[str], Any]:
+    import numpy as np
+
+    folder, their_pid, names, stamps, values = found
+    if their_pid != pid:
+        raise CommandError(folder, f"annotations of {their_pid!r}, but the episode is {pid!r}'s")
+    if len(stamps) != len(frames) or not np.allclose(stamps, frames.timestamp, atol=1e-5):
+        raise CommandError(folder, "annotations.csv does not match the episode's frame times")
+    return list(names), values
 
 
 @contextlib.contextmanager
