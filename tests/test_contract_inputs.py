@@ -266,6 +266,27 @@ SCRIPT_FILES: dict[str, Make] = {
     "a FIFO": _fifo("keys.txt"),
 }
 
+
+def _annotation_dir(make: Make) -> Make:
+    """An annotation folder (annotate open --out DIR) whose episode.json is ``make``'s file."""
+
+    def made(d: Path) -> Path:
+        folder = d / "ann"
+        folder.mkdir()
+        p = make(folder)
+        if p.exists() or p.is_symlink():
+            p.rename(folder / "episode.json")
+        return folder
+
+    return made
+
+
+ANNOTATION_DIRS: dict[str, Make] = {
+    "a file": _write("ann", b"not a folder"),
+    "missing": _missing("ann"),
+    **{f"episode.json {kind}": _annotation_dir(make) for kind, make in JSON_FILES.items()},
+}
+
 ANNOTATE = ["annotate", "open", "--annotator", "A"]
 ANNOTATE_STORE = ["--episode-id", "1", "--out", "{out}"]
 
@@ -285,6 +306,8 @@ CASES: list[tuple[str, list[str], dict[str, Make]]] = [
     ("collect --records", [*COLLECT, "--recorded", "0", "--records", "{}"], RECORD_FILES),
     ("payout --store", ["payout", "P01", "--store", "{}"], STORE_FILES),
     ("export STORE", ["export", "{}", "{out}"], STORE_FILES),
+    # the annotation folders are read before any store is opened: the store slot needs no store
+    ("export --annotations", ["export", "{csv}", "{out}", "--annotations", "{}"], ANNOTATION_DIRS),
     ("forget --store", ["forget", "P01", "--store", "{}", "--yes"], STORE_FILES),
     ("replay STORE", ["replay", "{}", "--session", "1", "--out", "{out}"], STORE_FILES),
     ("replay DATASET", ["replay", "{}", "--out", "{out}"], DATASETS),
