@@ -201,3 +201,16 @@ def check_input(path: str | os.PathLike[str], what: str = "input") -> Path:
     """Check up front that ``path`` is a regular, readable file (see :func:`open_input`)."""
     open_input(path, what).close()
     return Path(path)
+
+
+def read_text_input(path: str | os.PathLike[str], what: str, max_bytes: int = 1_000_000) -> str:
+    """A small UTF-8 input file's text (a key script, a list): a regular file (see
+    :func:`open_input`), at most ``max_bytes``; else a CommandError naming it."""
+    with open_input(path, what) as f:
+        data = f.read(max_bytes + 1)
+    if len(data) > max_bytes:
+        raise CommandError(path, f"a {what} is at most {max_bytes:,} bytes")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise CommandError(path, f"a {what} is UTF-8 text (byte {e.start} is not)") from None

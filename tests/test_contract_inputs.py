@@ -288,6 +288,7 @@ ANNOTATION_DIRS: dict[str, Make] = {
 }
 
 ANNOTATE = ["annotate", "open", "--annotator", "A"]
+PROXY_RUN = ["proxy", "run", "--proxy", "A", "--answers", "{out}/answers.json"]
 ANNOTATE_STORE = ["--episode-id", "1", "--out", "{out}"]
 
 # (command line with "{}" where the hostile file goes, the table of hostile files)
@@ -382,6 +383,12 @@ CASES: list[tuple[str, list[str], dict[str, Make]]] = [
         CSV_FILES,
     ),
     ("keys issue DIR", ["keys", "issue", "{}", "game"], KEYS_DIRS),
+    ("proxy run SOURCE", [*PROXY_RUN, "{}"], DATASETS),
+    ("proxy run STORE", [*PROXY_RUN, "{}"], STORE_FILES),
+    ("proxy run --script", [*PROXY_RUN, "{dataset}", "--script", "{}"], SCRIPT_FILES),
+    ("proxy report SOURCE", ["proxy", "report", "{}", "--answers", "{out}/a.json"], DATASETS),
+    ("proxy report STORE", ["proxy", "report", "{}", "--answers", "{out}/a.json"], STORE_FILES),
+    ("proxy report --answers", ["proxy", "report", "{dataset}", "--answers", "{}"], JSON_FILES),
     ("annotate open EPISODE", [*ANNOTATE, "{}"], DATASETS),
     ("annotate open STORE", [*ANNOTATE, "{}", *ANNOTATE_STORE], STORE_FILES),
     (
@@ -444,7 +451,7 @@ def test_the_table_covers_every_sub_command_that_reads_a_file():
     from app.cli import build_parser
 
     parser = build_parser()
-    grouped = ("model", "robotaxi", "dataset", "node", "face", "keys", "annotate")
+    grouped = ("model", "robotaxi", "dataset", "node", "face", "keys", "annotate", "proxy")
     reading = {" ".join(c[1][:2]) if c[1][0] in grouped else c[1][0] for c in CASES}
     names = set()
     for action in parser._subparsers._group_actions:  # argparse keeps sub-commands here

@@ -253,7 +253,7 @@ def test_bad_scripts(text, message):
     [
         ("none", ["run", "{ds}", "--proxy", "x", "--script", "{tmp}/missing"], "missing"),
         ("badscript", ["run", "{ds}", "--proxy", "x", "--script", "{tmp}/keys"], "unknown key"),
-        ("notjson", ["report", "{ds}", "--answers", "{tmp}/a.json"], "not JSON"),
+        ("notjson", ["report", "{ds}", "--answers", "{tmp}/a.json"], "not valid JSON"),
         ("foreign", ["report", "{ds}", "--answers", "{tmp}/a.json"], "not a proxy answers"),
         (
             "seed",

@@ -74,16 +74,9 @@ def _open(args) -> int:
         raise CommandError("--headless", "needs --script FILE (the keys to press)")
     script = None
     if args.script is not None:
-        from app.outputs import open_input
+        from app.outputs import read_text_input
 
-        with open_input(args.script, "key script") as f:
-            data = f.read(1_000_000 + 1)
-        if len(data) > 1_000_000:
-            raise CommandError(args.script, "a key script is at most 1 MB")
-        try:
-            text = data.decode("utf-8")
-        except UnicodeDecodeError:
-            raise CommandError(args.script, "a key script is UTF-8 text") from None
+        text = read_text_input(args.script, "key script")
         script = (parse_script(text, args.script), text, str(args.script))
     if args.screenshot is not None:
         check_output(args.screenshot, force=args.force, what="screenshot")

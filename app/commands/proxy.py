@@ -8,7 +8,7 @@ from pathlib import Path
 
 from app.argtypes import SEED, int_in
 from app.errors import EXIT_INTERRUPTED, CommandError, warn
-from app.outputs import check_input, check_output, sidecar
+from app.outputs import check_input, check_output, read_text_input, sidecar
 
 
 def register(commands: argparse._SubParsersAction) -> None:
@@ -91,8 +91,7 @@ def _run(args) -> int:
     path = _answers_path(args)
     script = None
     if args.script is not None:
-        check_input(args.script, "script")
-        script = iter(parse_script(args.script.read_text(encoding="utf-8"), str(args.script)))
+        script = iter(parse_script(read_text_input(args.script, "key script"), str(args.script)))
     source = Source(args.source)
     try:
         steps = args.steps
@@ -138,8 +137,13 @@ def _report(args) -> int:
 
     from app.study.proxy import Answers, Source, mapping_taus, row_tau, table, table_text
 
-    path = args.answers or sidecar(args.source, "proxy.json")
-    check_input(path, "answers file")
+    source = Source(args.source)  # the source first: its errors name it
+    try:
+        path = args.answers or sidecar(args.source, "proxy.json")
+        check_input(path, "answers file")
+    except BaseException:
+        source.close()
+        raise
     model_file = args.model
     if args.model is not None:
         from reaction.mapping import default_model_path, is_default_name
@@ -147,9 +151,8 @@ def _report(args) -> int:
         model_file = default_model_path() if is_default_name(args.model) else args.model
     if args.plot is not None:
         check_output(args.plot, inputs=[args.source, path, model_file], force=args.force)
-    answers = Answers.open(path)
-    source = Source(args.source)
     try:
+        answers = Answers.open(path)
         per: dict[str, list[float]] = {}
         pids = sorted({r["participant"] for r in answers.rows})
         unknown = [p for p in pids if p not in source.participants]

@@ -369,12 +369,12 @@ class Answers:
 
 
 def read_answers(path: Path) -> dict[str, Any]:
+    from reaction.jsonfile import JSONFileError, read_json
+
     try:
-        doc = json.loads(Path(path).read_text(encoding="utf-8"))
-    except UnicodeDecodeError:
-        raise ProxyError(f"{path}: not a text file") from None
-    except json.JSONDecodeError as e:
-        raise ProxyError(f"{path}: not JSON ({e.msg}, line {e.lineno})") from None
+        doc = read_json(path, "proxy answers file")  # refuses FIFOs, deep nesting, NaN
+    except JSONFileError as e:
+        raise ProxyError(str(e)) from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise ProxyError(f"{path}: not a proxy answers file (format {FORMAT!r})")
     for key in ("seed", "steps"):
