@@ -494,7 +494,7 @@ def run_online(args: argparse.Namespace, study: StudyHooks | None = None) -> int
             if zsession is not None:
                 with contextlib.suppress(Exception):
                     zsession.close()
-                _remove_hub_socket(plan)
+            _remove_hub_socket(plan)  # also when the hub failed to open after its folder was made
             if recorder is not None:
                 recorder.close()
                 _print_summary(plan, recorder)
