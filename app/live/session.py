@@ -316,7 +316,8 @@ def _remove_hub_socket(plan: Plan) -> None:
     path = plan.socket
     with contextlib.suppress(OSError):
         path.unlink()
-        if path.parent != plan.out.resolve():
+    if path.parent != plan.out.resolve():  # the private folder made for it, now empty
+        with contextlib.suppress(OSError):
             path.parent.rmdir()
 
 
