@@ -6,6 +6,7 @@ socket inside the private run folder)."""
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import shlex
 import signal
@@ -228,3 +229,17 @@ def test_the_served_rerun_viewer_listens_on_loopback_only(tmp_path):
         for pid in pids - {proc.pid}:  # the viewer, had it outlived the session
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
+
+
+def test_a_run_folder_too_deep_for_a_unix_socket_gets_a_private_one_and_removes_it(tmp_path):
+    out = tmp_path / ("a-long-folder-name-" * 5) / "run"
+    done = _under_umask(
+        0o022, ["online", "--headless", "--steps", "10", "--time-scale", "100", "--out", out]
+    )
+    assert done.returncode == 0, done.stderr
+    (hub,) = json.loads((out / "config.json").read_text())["zenoh"]["listen"]
+    socket = Path(hub.removeprefix("unixsock-stream/"))
+    assert socket.name == "zenoh.sock" and socket.parent != out.resolve(), hub
+    assert len(os.fsencode(socket)) <= 100
+    assert not socket.parent.exists(), "the private folder went with the session"
+    assert _not_private(out) == {}
