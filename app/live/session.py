@@ -316,7 +316,8 @@ def _remove_hub_socket(plan: Plan) -> None:
     path = plan.socket
     with contextlib.suppress(OSError):
         path.unlink()
-        if path.parent != plan.out.resolve():
+    if path.parent != plan.out.resolve():  # the private folder made for it, now empty
+        with contextlib.suppress(OSError):
             path.parent.rmdir()
 
 
@@ -494,7 +495,7 @@ def run_online(args: argparse.Namespace, study: StudyHooks | None = None) -> int
             if zsession is not None:
                 with contextlib.suppress(Exception):
                     zsession.close()
-                _remove_hub_socket(plan)
+            _remove_hub_socket(plan)  # also when the hub failed to open after its folder was made
             if recorder is not None:
                 recorder.close()
                 _print_summary(plan, recorder)
