@@ -107,8 +107,9 @@ def test_kappa_of_identical_annotators_is_1_and_of_a_shuffled_one_lower(sim, tmp
     ds = episode_copy(sim, tmp_path)
     rel = Path("P01/episode_1")
     _, _, values = read_annotations(ref / rel / "annotations.csv")
-    rng = np.random.default_rng(0)
-    shuffled = values[rng.permutation(len(values))]
+    # another annotator's marks: the same intervals, a third of the episode later (a per-frame
+    # shuffle would mean a toggle, and an autosave, at nearly every frame)
+    shuffled = np.roll(values, len(values) // 3, axis=0)
     for name, v in (("ann", values), ("bob", values), ("eve", shuffled)):
         script = tmp_path / f"{name}.keys"
         script.write_text(script_for(v))
