@@ -18,6 +18,7 @@ import pygame
 
 from app.study.annotate import Session
 from app.study.annotation import LEGEND, TRACKS, ScriptLine
+from app.study.screens import get_font
 from reaction.schema import AU_R_COLUMNS
 
 SIZE = (1280, 720)
@@ -27,20 +28,10 @@ COLOURS = [
     (255, 205, 60), (230, 120, 200), (120, 200, 255), (255, 120, 90),
     (120, 230, 140), (180, 150, 255), (255, 170, 90), (100, 220, 120), (240, 90, 90),
 ]  # fmt: skip
-_FONTS: dict[int, pygame.font.Font] = {}
-
-
-def _font(size: int) -> pygame.font.Font:
-    if not pygame.font.get_init():
-        pygame.font.init()
-        _FONTS.clear()
-    if size not in _FONTS:
-        _FONTS[size] = pygame.font.Font(None, size)
-    return _FONTS[size]
 
 
 def _text(surface, text, pos, size=22, colour=TEXT) -> None:
-    surface.blit(_font(size).render(text, True, colour), pos)
+    surface.blit(get_font(size).render(text, True, colour), pos)
 
 
 def open_display(headless: bool) -> pygame.Surface:

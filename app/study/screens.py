@@ -49,7 +49,8 @@ HIGHLIGHT = (255, 205, 60)
 _FONTS: dict[int, pygame.font.Font] = {}
 
 
-def _font(size: int) -> pygame.font.Font:
+def get_font(size: int) -> pygame.font.Font:
+    """pygame's default font at ``size`` px, made once per size (and again after a re-init)."""
     if not pygame.font.get_init():
         pygame.font.init()
         _FONTS.clear()
@@ -160,13 +161,13 @@ class PygameUI:
         s.fill(BACKGROUND)
         w, _ = self.size
         margin = 40
-        s.blit(_font(48).render(title, True, HIGHLIGHT), (margin, 30))
+        s.blit(get_font(48).render(title, True, HIGHLIGHT), (margin, 30))
         y = 100
-        font = _font(28)
+        font = get_font(28)
         for line in wrap(body, font, w - 2 * margin):
             s.blit(font.render(line, True, PANEL_TEXT), (margin, y))
             y += 30
-        s.blit(_font(26).render(footer, True, PANEL_DIM), (margin, self.size[1] - 50))
+        s.blit(get_font(26).render(footer, True, PANEL_DIM), (margin, self.size[1] - 50))
         self._flip(name)
 
     # -- the screens --
@@ -228,7 +229,7 @@ class PygameUI:
             s.fill(BACKGROUND)
             w, h = self.size
             s.blit(
-                _font(48).render(
+                get_font(48).render(
                     f"Episode {slot + 1} of {episodes}: choose your vehicle", True, HIGHLIGHT
                 ),
                 (40, 30),
@@ -239,10 +240,12 @@ class PygameUI:
                 if i == choice:
                     pygame.draw.rect(s, HIGHLIGHT, pygame.Rect(cx - 80, h / 2 - 110, 160, 220), 4)
                 draw_car(s, (cx, h / 2 - 10), 150, 0.0, skin.body, skin.trim, taxi_sign=True)
-                label = _font(34).render(name.capitalize(), True, PANEL_TEXT)
+                label = get_font(34).render(name.capitalize(), True, PANEL_TEXT)
                 s.blit(label, label.get_rect(midtop=(cx, h / 2 + 120)))
             s.blit(
-                _font(26).render("Left / Right to choose  -  Enter to lease it", True, PANEL_DIM),
+                get_font(26).render(
+                    "Left / Right to choose  -  Enter to lease it", True, PANEL_DIM
+                ),
                 (40, h - 50),
             )
             self._flip(f"vehicle-{slot + 1}")
@@ -302,10 +305,10 @@ class PygameUI:
         x = lay.panel_x + lay.margin
         y = lay.step_y + 40
         if screen.balance is not None:
-            chips = _font(32).render(f"Chips {format_dollars(screen.balance)}", True, PANEL_TEXT)
+            chips = get_font(32).render(f"Chips {format_dollars(screen.balance)}", True, PANEL_TEXT)
             self.screen.blit(chips, (x, y))
             y += 36
-        self.screen.blit(_font(24).render(screen.title, True, PANEL_DIM), (x, y))
+        self.screen.blit(get_font(24).render(screen.title, True, PANEL_DIM), (x, y))
         pygame.display.flip()
 
     def end_episode(self) -> None:
